@@ -1,0 +1,32 @@
+# One-command set-up and checks. `make install` makes .venv with everything; `make test` runs the suite.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+
+.PHONY: install test test-fast lint format smoke clean
+
+install:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[dev]"
+	@# Offscreen rendering for --video on a machine with no display (Debian/Ubuntu; skipped elsewhere).
+	@if command -v apt-get >/dev/null 2>&1 && ! ldconfig -p | grep -q libOSMesa; then \
+	  (apt-get update -qq && apt-get install -y -qq libosmesa6 >/dev/null) || echo "note: could not install libosmesa6 (needed only for --video on CPU)"; fi
+
+test:
+	$(BIN)/python -m pytest -q
+
+test-fast:
+	$(BIN)/python -m pytest -q -m "not slow"
+
+lint:
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+format:
+	$(BIN)/ruff format . && $(BIN)/ruff check --fix .
+
+smoke:
+	$(BIN)/python run.py --env inverted_pendulum --num-envs 8 --batch-size 64 --total-steps 4000 --learning-starts 500
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache

@@ -1,0 +1,154 @@
+"""Batched-environment state, the VecEnv protocol, and the shared auto-reset step logic."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
+
+import flax
+import jax
+import jax.numpy as jnp
+
+# A batched reset: (key, num_envs) -> (physics, obs), with num_envs static.
+ResetFn = Callable[[jax.Array, int], tuple[Any, jax.Array]]
+
+
+@flax.struct.dataclass
+class EnvState:
+    """State of N environments stepped in lockstep; see field comments for semantics."""
+
+    physics: Any  # batched simulator state, opaque to callers
+    obs: jax.Array  # [N, obs_dim] observation to act on now (reset obs where the last step ended)
+    next_obs: jax.Array  # [N, obs_dim] true observation reached by the last step, pre-auto-reset
+    reward: jax.Array  # [N] f32
+    terminated: jax.Array  # [N] bool, real termination
+    truncated: jax.Array  # [N] bool, time limit hit without terminating
+    nan: jax.Array  # [N] bool, physics went non-finite; transition must be masked out
+    step_count: jax.Array  # [N] i32 steps in the current episode
+    episode_return: jax.Array  # [N] f32 running return of the current episode
+    done_return: jax.Array  # [N] f32 return of the episode that just ended (0 elsewhere)
+    done_length: jax.Array  # [N] i32 length of the episode that just ended (0 elsewhere)
+    key: jax.Array  # single PRNG key for auto-reset randomness
+
+
+@runtime_checkable
+class VecEnv(Protocol):
+    """A batched environment; reset/step are pure and jittable."""
+
+    name: str
+    obs_size: int
+    action_size: int
+    episode_length: int
+
+    def reset(self, key: jax.Array, num_envs: int) -> EnvState: ...
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState: ...
+
+
+def strong(tree: Any, like: Any = None) -> Any:
+    """Casts every leaf to a strongly-typed array (of `like`'s leaf dtypes if given).
+
+    Weak types leak in from Python scalars (e.g. `reward = 1.0`) and would make a
+    lax.scan carry change type between reset and step.
+    """
+    if like is None:
+        return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
+    return jax.tree.map(lambda ref, x: jnp.asarray(x, dtype=ref.dtype), like, tree)
+
+
+def select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
+    """Per-env jnp.where over two pytrees whose leaves all lead with the [N] batch axis."""
+
+    def pick(a: jax.Array, b: jax.Array) -> jax.Array:
+        m = mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim))
+        return jnp.where(m, a, b)
+
+    return jax.tree.map(pick, on_true, on_false)
+
+
+def initial_state(physics: Any, obs: jax.Array, key: jax.Array) -> EnvState:
+    """Wraps a freshly reset batch into an EnvState with step-compatible dtypes."""
+    n = obs.shape[0]
+    obs = jnp.asarray(obs, jnp.float32)
+    zf = jnp.zeros((n,), jnp.float32)
+    zb = jnp.zeros((n,), jnp.bool_)
+    zi = jnp.zeros((n,), jnp.int32)
+    return EnvState(
+        physics=physics,
+        obs=obs,
+        next_obs=obs,
+        reward=zf,
+        terminated=zb,
+        truncated=zb,
+        nan=zb,
+        step_count=zi,
+        episode_return=zf,
+        done_return=zf,
+        done_length=zi,
+        key=key,
+    )
+
+
+def finish_step(
+    state: EnvState,
+    physics: Any,
+    obs: jax.Array,
+    reward: jax.Array,
+    terminated: jax.Array,
+    finite: jax.Array,
+    reset_fn: ResetFn,
+    episode_length: int,
+) -> EnvState:
+    """Books episode statistics and auto-resets finished envs after a raw batched step.
+
+    `physics/obs/reward/terminated` are the raw post-step values, `finite` is [N] bool
+    (False where the simulation blew up). The pre-reset observation survives as next_obs.
+    """
+    n = obs.shape[0]
+    key, reset_key = jax.random.split(state.key)
+    nan = ~finite
+    obs = jnp.asarray(obs, jnp.float32)
+    # jnp.where does not propagate NaN from the unselected branch, so zeroing is safe.
+    next_obs = jnp.where(nan[:, None], 0.0, obs).astype(jnp.float32)
+    reward = jnp.where(nan, 0.0, reward).astype(jnp.float32)
+    terminated = jnp.asarray(terminated, jnp.bool_) & ~nan
+    step_count = state.step_count + 1
+    truncated = (step_count >= episode_length) & ~terminated & ~nan
+    ended = terminated | truncated
+    done = ended | nan
+    episode_return = state.episode_return + reward
+    done_return = jnp.where(ended, episode_return, 0.0).astype(jnp.float32)
+    done_length = jnp.where(ended, step_count, 0).astype(jnp.int32)
+
+    def with_reset() -> tuple[Any, jax.Array]:
+        fresh_physics, fresh_obs = reset_fn(reset_key, n)
+        fresh_obs = jnp.asarray(fresh_obs, jnp.float32)
+        return select(done, fresh_physics, physics), jnp.where(done[:, None], fresh_obs, next_obs)
+
+    # Skip the batched reset on steps where nothing finished (most of them). Under an
+    # outer vmap this becomes a select and both branches run, which is still correct.
+    physics, obs_now = jax.lax.cond(jnp.any(done), with_reset, lambda: (physics, next_obs))
+
+    return EnvState(
+        physics=physics,
+        obs=obs_now,
+        next_obs=next_obs,
+        reward=reward,
+        terminated=terminated,
+        truncated=truncated,
+        nan=nan,
+        step_count=jnp.where(done, 0, step_count).astype(jnp.int32),
+        episode_return=jnp.where(done, 0.0, episode_return).astype(jnp.float32),
+        done_return=done_return,
+        done_length=done_length,
+        key=key,
+    )
+
+
+def all_finite(*arrays: jax.Array) -> jax.Array:
+    """[N] bool: every element of each [N, ...] array is finite for that env."""
+    out = None
+    for a in arrays:
+        ok = jnp.isfinite(a).reshape(a.shape[0], -1).all(axis=1)
+        out = ok if out is None else out & ok
+    return out

@@ -1,0 +1,87 @@
+"""MuJoCo locomotion/control tasks: unwrapped Brax MJX envs, vmapped, with our own auto-reset."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax import envs as brax_envs
+
+from envs.base import EnvState, all_finite, finish_step, initial_state, strong
+
+# Our name -> Brax registry name.
+BRAX_NAMES: dict[str, str] = {
+    "ant": "ant",
+    "halfcheetah": "halfcheetah",
+    "hopper": "hopper",
+    "humanoid": "humanoid",
+    "inverted_pendulum": "inverted_pendulum",
+    "reacher": "reacher",
+    "walker2d": "walker2d",
+}
+
+# Per-task time limits; all 1000 today but kept per task so one can change independently.
+DEFAULT_EPISODE_LENGTH: dict[str, int] = {name: 1000 for name in BRAX_NAMES}
+
+
+class BraxVecEnv:
+    """N copies of one Brax MJX task, reset and stepped with jax.vmap.
+
+    Brax's own wrappers are deliberately not used: its AutoResetWrapper overwrites the
+    final observation of an episode, which an off-policy learner needs for bootstrapping.
+    """
+
+    def __init__(self, name: str, *, episode_length: int | None = None, **brax_kwargs: Any) -> None:
+        if name not in BRAX_NAMES:
+            raise ValueError(f"unknown brax task {name!r}; valid: {', '.join(BRAX_NAMES)}")
+        self.name = name
+        self.episode_length = int(
+            DEFAULT_EPISODE_LENGTH[name] if episode_length is None else episode_length
+        )
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        self.brax_env = brax_envs.get_environment(BRAX_NAMES[name], backend="mjx", **brax_kwargs)
+        self.action_size = int(self.brax_env.action_size)
+
+    @functools.cached_property
+    def _single_spec(self) -> brax_envs.State:
+        # Traced, never run: brax's observation_size property would execute reset eagerly.
+        return jax.eval_shape(self.brax_env.reset, jax.random.PRNGKey(0))
+
+    @property
+    def obs_size(self) -> int:
+        return int(self._single_spec.obs.shape[-1])
+
+    def __repr__(self) -> str:
+        return f"BraxVecEnv({self.name!r}, episode_length={self.episode_length})"
+
+    def _reset_physics(self, key: jax.Array, num_envs: int) -> tuple[brax_envs.State, jax.Array]:
+        keys = jax.random.split(key, num_envs)
+        bstate = strong(jax.vmap(self.brax_env.reset)(keys), self._single_spec)
+        return bstate, bstate.obs
+
+    def reset(self, key: jax.Array, num_envs: int) -> EnvState:
+        key, sub = jax.random.split(key)
+        physics, obs = self._reset_physics(sub, num_envs)
+        return initial_state(physics, obs, key)
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        action = jnp.asarray(action, jnp.float32)
+        # Brax's step functions mutate state.metrics in place; vmap hands them copies.
+        bstate = jax.vmap(self.brax_env.step)(state.physics, action)
+        # Cast back to reset's dtypes: brax steps return weak-typed Python-float rewards/dones.
+        bstate = strong(bstate, self._single_spec)
+        ps = bstate.pipeline_state
+        finite = all_finite(bstate.obs, bstate.reward, ps.qpos, ps.qvel)
+        return finish_step(
+            state,
+            physics=bstate,
+            obs=bstate.obs,
+            reward=bstate.reward,
+            terminated=bstate.done > 0.5,
+            finite=finite,
+            reset_fn=self._reset_physics,
+            episode_length=self.episode_length,
+        )

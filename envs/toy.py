@@ -1,0 +1,121 @@
+"""Pure-JAX toy tasks with the VecEnv API: instant to compile, for tests and sanity checks."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs.base import EnvState, all_finite, finish_step, initial_state
+
+
+class Multimodal:
+    """One-step bandit with two equal reward optima at a = (+-centre, 0, ..., 0).
+
+    Observation is the constant [1.0]; every step terminates. A unimodal Gaussian policy
+    tends to average the two modes, an expressive (flow) policy should commit to one.
+    """
+
+    episode_length = 1  # every step terminates, so a time limit never applies
+    obs_size = 1
+
+    def __init__(self, action_dim: int = 1, centre: float = 0.6, width: float = 0.1) -> None:
+        if action_dim < 1:
+            raise ValueError(f"action_dim must be >= 1, got {action_dim}")
+        self.name = "multimodal"
+        self.action_size = int(action_dim)
+        self.centre = float(centre)
+        self.width = float(width)
+
+    def __repr__(self) -> str:
+        return f"Multimodal(action_dim={self.action_size})"
+
+    def reward(self, action: jax.Array) -> jax.Array:
+        """[..., action_size] -> [...] sum of the two Gaussian bumps."""
+        offset = jnp.zeros((self.action_size,), jnp.float32).at[0].set(self.centre)
+        scale = 1.0 / (2.0 * self.width**2)
+        d_pos = jnp.sum((action - offset) ** 2, axis=-1)
+        d_neg = jnp.sum((action + offset) ** 2, axis=-1)
+        return (jnp.exp(-d_pos * scale) + jnp.exp(-d_neg * scale)).astype(jnp.float32)
+
+    def _reset_physics(self, key: jax.Array, num_envs: int) -> tuple[jax.Array, jax.Array]:
+        del key
+        return jnp.zeros((num_envs,), jnp.float32), jnp.ones((num_envs, 1), jnp.float32)
+
+    def reset(self, key: jax.Array, num_envs: int) -> EnvState:
+        key, sub = jax.random.split(key)
+        physics, obs = self._reset_physics(sub, num_envs)
+        return initial_state(physics, obs, key)
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        action = jnp.asarray(action, jnp.float32)
+        n = action.shape[0]
+        reward = self.reward(action)
+        obs = jnp.ones((n, 1), jnp.float32)
+        return finish_step(
+            state,
+            physics=state.physics,
+            obs=obs,
+            reward=reward,
+            terminated=jnp.ones((n,), jnp.bool_),
+            finite=all_finite(reward),
+            reset_fn=self._reset_physics,
+            episode_length=self.episode_length,
+        )
+
+
+class PointMass:
+    """2-D point mass driven by a force; reward pulls it to the origin.
+
+    obs = [x, y, vx, vy]; semi-implicit Euler with light damping; terminates when the
+    point leaves radius `radius`; initial position uniform in [-1, 1]^2, at rest.
+    """
+
+    obs_size = 4
+    action_size = 2
+
+    def __init__(
+        self,
+        episode_length: int = 1000,
+        dt: float = 0.1,
+        damping: float = 0.1,
+        radius: float = 5.0,
+    ) -> None:
+        if episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+        self.name = "point"
+        self.episode_length = int(episode_length)
+        self.dt = float(dt)
+        self.damping = float(damping)
+        self.radius = float(radius)
+
+    def __repr__(self) -> str:
+        return f"PointMass(episode_length={self.episode_length})"
+
+    def _reset_physics(self, key: jax.Array, num_envs: int) -> tuple[jax.Array, jax.Array]:
+        pos = jax.random.uniform(key, (num_envs, 2), jnp.float32, -1.0, 1.0)
+        physics = jnp.concatenate([pos, jnp.zeros((num_envs, 2), jnp.float32)], axis=1)
+        return physics, physics
+
+    def reset(self, key: jax.Array, num_envs: int) -> EnvState:
+        key, sub = jax.random.split(key)
+        physics, obs = self._reset_physics(sub, num_envs)
+        return initial_state(physics, obs, key)
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        action = jnp.asarray(action, jnp.float32)
+        pos, vel = state.physics[:, :2], state.physics[:, 2:]
+        vel = vel + self.dt * (action - self.damping * vel)
+        pos = pos + self.dt * vel
+        physics = jnp.concatenate([pos, vel], axis=1)
+        dist = jnp.linalg.norm(pos, axis=-1)
+        reward = -dist - 0.01 * jnp.sum(action**2, axis=-1)
+        return finish_step(
+            state,
+            physics=physics,
+            obs=physics,
+            reward=reward,
+            terminated=dist > self.radius,
+            finite=all_finite(physics, reward),
+            reset_fn=self._reset_physics,
+            episode_length=self.episode_length,
+        )

@@ -1,0 +1,212 @@
+"""Typed, frozen training config, per-env presets and validation (errors name the flag).
+
+`Config` is read by tyro: every field's docstring is its `--help` text. Derived values (iterations
+per chunk, per-env buffer capacity, target entropy) are functions of the config, never written
+back into it. `validate` checks every flag before anything compiles; `ConfigError` carries a
+one-line message that `run.py` prints before exiting with status 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Literal
+
+ACTORS = ("flow", "gaussian")
+CRITICS = ("quantile", "mean")
+TRACES = ("auto", "exact", "hutchinson", "logdet")
+
+
+class ConfigError(ValueError):
+    """A bad flag value; the message is one line that names the flag and the allowed values."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """Train FP-DRL (flow actor + quantile critic, SAC-style) or its ablations on MJX tasks."""
+
+    # --- what to train ---
+    env: str = "ant"
+    """Task name: ant, halfcheetah, hopper, humanoid, inverted_pendulum, reacher, walker2d
+    (and the toy tasks point, multimodal)."""
+    preset: str | None = None
+    """Settings preset (defaults to the env's own preset); any flag given overrides it."""
+    actor: Literal["flow", "gaussian"] = "flow"
+    """Policy: 'flow' (FP-DRL's flow-matching policy) or 'gaussian' (tanh-Gaussian, as SAC)."""
+    critic: Literal["quantile", "mean"] = "quantile"
+    """Critic: 'quantile' (distributional, N quantiles) or 'mean' (scalar twin Q, as SAC)."""
+    seed: int = 0
+    """Random seed: networks, env resets, exploration and minibatches all derive from it."""
+
+    # --- scale ---
+    num_envs: int = 2048
+    """Simulations stepped in parallel."""
+    total_steps: int = 10_000_000
+    """Environment steps to train for, summed over all envs (rounded up to whole chunks)."""
+    episode_length: int = 1000
+    """Time limit per episode; reaching it truncates (bootstrapped), it does not terminate."""
+
+    # --- replay and updates ---
+    buffer_size: int = 4_194_304
+    """Replay capacity in transitions, split evenly over the envs."""
+    batch_size: int = 8192
+    """Minibatch size of each gradient update."""
+    learning_starts: int = 65_536
+    """Env steps of uniform random actions before learning starts."""
+    updates_per_step: int = 8
+    """Gradient updates after each vectorised env step (G)."""
+    policy_delay: int = 1
+    """Actor and temperature are updated every this many critic updates."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """EMA rate of the target critics."""
+    reward_scale: float = 1.0
+    """Rewards are multiplied by this before learning (returns are logged unscaled)."""
+    normalize_obs: bool = True
+    """Running mean/std observation normalisation."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log-alpha."""
+    init_alpha: float = 0.1
+    """Initial temperature."""
+    target_entropy: float | None = None
+    """Target entropy of the temperature tuning; default -|A|."""
+    max_grad_norm: float | None = None
+    """Clip each network's gradient to this global norm (off when unset)."""
+
+    # --- networks ---
+    flow_steps: int = 4
+    """Euler steps K of the flow policy."""
+    d_model: int = 64
+    """Width of the velocity Transformer."""
+    num_layers: int = 2
+    """Transformer blocks of the velocity field."""
+    num_heads: int = 4
+    """Attention heads (must divide d_model)."""
+    trace: Literal["auto", "exact", "hutchinson", "logdet"] = "auto"
+    """log-prob of the flow: exact Jacobian trace, Hutchinson estimate, exact log-det of each
+    Euler step, or auto (exact up to --auto-exact-max-dim action dims, Hutchinson above)."""
+    hutchinson_probes: int = 1
+    """Rademacher probes per Euler step for the Hutchinson trace."""
+    auto_exact_max_dim: int = 6
+    """Largest action dimension for which trace=auto computes the exact trace."""
+    num_quantiles: int = 32
+    """Quantiles N of each distributional critic."""
+    kappa: float = 1.0
+    """Huber threshold of the quantile loss."""
+    critic_hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden layer sizes of each critic."""
+    actor_hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the Gaussian actor (and of the flow actor's state encoder: first)."""
+
+    # --- logging, eval, checkpoints ---
+    log_every: int = 262_144
+    """Env steps per compiled chunk; progress and metrics are written after each chunk."""
+    eval_every: int = 2_097_152
+    """Env steps between evaluations (0: only at the end)."""
+    eval_episodes: int = 10
+    """Episodes per evaluation, run in parallel on fresh envs."""
+    eval_deterministic: bool = True
+    """Evaluate the policy's mode (flow from a0 = 0, Gaussian mean) instead of samples."""
+    run_dir: str | None = None
+    """Output folder (default runs/<env>-<actor>-<critic>-<seed>-<timestamp>)."""
+
+    # --- derived values (functions, never stored) ---
+    def buffer_per_env(self) -> int:
+        return self.buffer_size // self.num_envs
+
+    def iters_per_chunk(self) -> int:
+        return max(1, self.log_every // self.num_envs)
+
+    def steps_per_chunk(self) -> int:
+        return self.iters_per_chunk() * self.num_envs
+
+    def num_chunks(self) -> int:
+        return math.ceil(self.total_steps / self.steps_per_chunk())
+
+    def learning_starts_iters(self) -> int:
+        return math.ceil(self.learning_starts / self.num_envs)
+
+    def target_entropy_for(self, action_size: int) -> float:
+        return -float(action_size) if self.target_entropy is None else self.target_entropy
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Config:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ConfigError(f"saved config has unknown fields {unknown}")
+        d = dict(d)
+        for k in ("critic_hidden", "actor_hidden"):
+            if k in d and d[k] is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> None:
+    """Raise ConfigError (one line naming the flag) on the first bad value."""
+
+    def need(ok: bool, field: str, allowed: str) -> None:
+        if not ok:
+            raise ConfigError(f"{flag(field)}: got {getattr(cfg, field)!r}, expected {allowed}")
+
+    need(cfg.env in env_names, "env", "one of " + ", ".join(env_names))
+    need(cfg.actor in ACTORS, "actor", "one of " + ", ".join(ACTORS))
+    need(cfg.critic in CRITICS, "critic", "one of " + ", ".join(CRITICS))
+    need(cfg.trace in TRACES, "trace", "one of " + ", ".join(TRACES))
+    for f in ("num_envs", "total_steps", "episode_length", "buffer_size", "batch_size"):
+        need(getattr(cfg, f) > 0, f, "an integer > 0")
+    for f in ("updates_per_step", "policy_delay", "flow_steps", "d_model", "num_layers"):
+        need(getattr(cfg, f) >= 1, f, "an integer >= 1")
+    need(cfg.num_heads >= 1 and cfg.d_model % cfg.num_heads == 0, "num_heads", "a divisor of --d-model")
+    need(cfg.num_quantiles >= 1, "num_quantiles", "an integer >= 1")
+    need(cfg.hutchinson_probes >= 1, "hutchinson_probes", "an integer >= 1")
+    need(cfg.auto_exact_max_dim >= 0, "auto_exact_max_dim", "an integer >= 0")
+    need(cfg.learning_starts >= 0, "learning_starts", "an integer >= 0")
+    need(
+        cfg.learning_starts <= cfg.total_steps,
+        "learning_starts",
+        f"at most --total-steps ({cfg.total_steps})",
+    )
+    need(cfg.seed >= 0, "seed", "an integer >= 0")
+    need(cfg.total_steps < 2**31 - cfg.steps_per_chunk(), "total_steps", "below 2**31")
+    need(
+        cfg.num_envs % num_devices == 0,
+        "num_envs",
+        f"a multiple of the device count ({num_devices})",
+    )
+    need(
+        cfg.buffer_size >= cfg.num_envs,
+        "buffer_size",
+        f"at least --num-envs ({cfg.num_envs}) so every env has a slot",
+    )
+    need(
+        cfg.batch_size <= cfg.buffer_size,
+        "batch_size",
+        f"at most --buffer-size ({cfg.buffer_size})",
+    )
+    need(0.0 <= cfg.gamma <= 1.0, "gamma", "a number in [0, 1]")
+    need(0.0 < cfg.tau <= 1.0, "tau", "a number in (0, 1]")
+    need(cfg.kappa > 0, "kappa", "a number > 0")
+    need(cfg.init_alpha > 0, "init_alpha", "a number > 0")
+    for f in ("actor_lr", "critic_lr", "alpha_lr"):
+        need(getattr(cfg, f) > 0, f, "a number > 0")
+    need(cfg.max_grad_norm is None or cfg.max_grad_norm > 0, "max_grad_norm", "a number > 0")
+    need(cfg.reward_scale > 0, "reward_scale", "a number > 0")
+    need(all(h >= 1 for h in cfg.critic_hidden) and cfg.critic_hidden, "critic_hidden", "sizes >= 1")
+    need(all(h >= 1 for h in cfg.actor_hidden) and cfg.actor_hidden, "actor_hidden", "sizes >= 1")
+    need(cfg.log_every > 0, "log_every", "an integer > 0")
+    need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")
+    need(cfg.eval_episodes >= 1, "eval_episodes", "an integer >= 1")

@@ -1,0 +1,54 @@
+"""Per-task settings presets: plain data, applied under any flag the user gives.
+
+Each env's preset of the same name is its default; `--preset NAME` picks another. Values not
+named here fall back to `Config`'s defaults. `smoke` is the tiny CPU setting used in the README.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Locomotion on a GPU: thousands of envs, large batches, a few updates per vectorised step.
+    "ant": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),
+    "halfcheetah": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),
+    "hopper": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),
+    "walker2d": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),
+    "humanoid": dict(
+        num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=20_000_000, reward_scale=0.1
+    ),
+    # Short-horizon / low-dimensional tasks need far fewer envs.
+    "inverted_pendulum": dict(
+        num_envs=128, batch_size=1024, updates_per_step=4, total_steps=1_000_000,
+        learning_starts=8192, log_every=32_768, eval_every=262_144, buffer_size=1_048_576,
+    ),
+    "reacher": dict(
+        num_envs=512, batch_size=4096, updates_per_step=4, total_steps=5_000_000,
+        learning_starts=32_768, log_every=131_072, eval_every=1_048_576,
+    ),
+    # Toy tasks (pure JAX) and the CPU smoke setting.
+    "point": dict(
+        num_envs=16, batch_size=256, updates_per_step=1, total_steps=100_000,
+        learning_starts=2048, buffer_size=131_072, log_every=4096, eval_every=32_768,
+        episode_length=200,
+    ),
+    "multimodal": dict(
+        num_envs=64, batch_size=256, updates_per_step=1, total_steps=64_000,
+        learning_starts=1024, buffer_size=65_536, log_every=4096, eval_every=0,
+        episode_length=1, gamma=0.0,
+    ),
+    "smoke": dict(
+        num_envs=8, batch_size=64, updates_per_step=8, total_steps=4000, learning_starts=500,
+        buffer_size=65_536, log_every=400, eval_every=2000, eval_episodes=4,
+    ),
+}
+
+
+def preset_for(env: str, preset: str | None) -> dict[str, Any]:
+    """The overrides for `preset` (or the env's own preset, or none)."""
+    name = preset if preset is not None else env
+    if preset is not None and preset not in PRESETS:
+        from fpdrl_mjx.config import ConfigError
+
+        raise ConfigError(f"--preset: got {preset!r}, expected one of " + ", ".join(PRESETS))
+    return dict(PRESETS.get(name, {}))

@@ -1,0 +1,58 @@
+"""The pytrees that flow through the compiled loop: Transition and TrainState."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+
+Params = Any
+
+
+@flax.struct.dataclass
+class Transition:
+    """One step of experience; leading axes are [num_envs] in the rollout, [B] in a batch."""
+
+    obs: jax.Array  # [..., obs_dim] raw (unnormalised) observation acted on
+    action: jax.Array  # [..., act_dim] in [-1, 1]
+    reward: jax.Array  # [...] unscaled reward
+    next_obs: jax.Array  # [..., obs_dim] true next observation (before any auto-reset)
+    terminated: jax.Array  # [...] float32 1.0 where the episode really ended (no bootstrap)
+    valid: jax.Array  # [...] float32 0.0 for transitions from non-finite physics (masked out)
+
+
+@flax.struct.dataclass
+class NormState:
+    """Running mean / variance of observations (parallel Welford)."""
+
+    mean: jax.Array  # [obs_dim]
+    var: jax.Array  # [obs_dim]
+    count: jax.Array  # [] float32
+
+
+@flax.struct.dataclass
+class LearnerState:
+    """Everything the gradient updates change."""
+
+    actor: Params
+    critic: Params  # every leaf has a leading axis of 2 (the twin critics)
+    target_critic: Params
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    log_alpha: jax.Array  # []
+    num_updates: jax.Array  # [] int32 critic updates so far
+
+
+@flax.struct.dataclass
+class TrainState:
+    """The whole training state: one pytree that is scanned, donated and checkpointed."""
+
+    learner: LearnerState
+    obs_norm: NormState
+    buffer: Any  # fpdrl_mjx.buffer.Buffer
+    env: Any  # envs.EnvState
+    key: jax.Array
+    env_steps: jax.Array  # [] int32 env steps taken (all envs)
+    iteration: jax.Array  # [] int32 vectorised env steps taken
