@@ -51,12 +51,16 @@ def child(env_name: str, n: int, path: str, steps: int) -> dict:
             from mujoco import mjx
 
             sys_ = env.sys
-            data = jax.jit(jax.vmap(lambda _: mjx.forward(sys_, mjx.make_data(sys_))))(jnp.arange(n))
+            data = jax.jit(jax.vmap(lambda _: mjx.forward(sys_, mjx.make_data(sys_))))(
+                jnp.arange(n)
+            )
             n_frames = env._n_frames
 
             def step(d, a):
                 d = d.replace(ctrl=a)
-                return jax.lax.scan(lambda d, _: (jax.vmap(mjx.step, (None, 0))(sys_, d), None), d, None, n_frames)[0]
+                return jax.lax.scan(
+                    lambda d, _: (jax.vmap(mjx.step, (None, 0))(sys_, d), None), d, None, n_frames
+                )[0]
 
             state = data
 
@@ -107,20 +111,28 @@ def main() -> None:
                 cmd = [sys.executable, __file__, "--child", env_name, str(n), path, str(a.steps)]
                 r = subprocess.run(cmd, env=e, capture_output=True, text=True, timeout=900)
                 if r.returncode != 0:
-                    row = {"env": env_name, "num_envs": n, "variant": variant, "error": r.stderr[-300:]}
+                    row = {
+                        "env": env_name,
+                        "num_envs": n,
+                        "variant": variant,
+                        "error": r.stderr[-300:],
+                    }
                 else:
                     row = {**json.loads(r.stdout.strip().splitlines()[-1]), "variant": variant}
                 rows.append(row)
                 print(json.dumps(row), flush=True)
                 with open(a.out, "w") as f:
                     json.dump(rows, f, indent=1)
-    print(f"\n{'env':10} {'variant':15} {'envs':>6} {'env-steps/s':>12} {'ms/step':>8} {'compile':>8}")
+    print(
+        f"\n{'env':10} {'variant':15} {'envs':>6} {'env-steps/s':>12} {'ms/step':>8} {'compile':>8}"
+    )
     for r in rows:
         if "error" in r:
             print(f"{r['env']:10} {r['variant']:15} {r['num_envs']:>6}  ERROR {r['error'][-80:]!r}")
         else:
             print(
-                f"{r['env']:10} {r['variant']:15} {r['num_envs']:>6} {r['env_steps_per_s']:>12,.0f} "
+                f"{r['env']:10} {r['variant']:15} {r['num_envs']:>6} "
+                f"{r['env_steps_per_s']:>12,.0f} "
                 f"{r['ms_per_step']:>8.2f} {r['compile_plus_first_s']:>8.1f}"
             )
 

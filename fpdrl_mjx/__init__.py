@@ -1,3 +1,3 @@
-"""fpdrl-mjx: FP-DRL (flow policy + quantile critic, SAC-style) on MuJoCo MJX in one compiled loop."""
+"""fpdrl-mjx: FP-DRL (flow policy + quantile critic, SAC-style) on MuJoCo MJX, one compiled loop."""
 
 __version__ = "0.1.0"

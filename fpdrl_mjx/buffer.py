@@ -42,9 +42,11 @@ def init(num_envs: int, capacity: int, obs_dim: int, act_dim: int) -> Buffer:
 
 
 def insert(buf: Buffer, tr: Transition) -> Buffer:
-    """Write one step of all envs (leaves [num_envs, ...]) at column `ptr`, overwriting the oldest."""
+    """Write one step of all envs (leaves [num_envs, ...]) at column `ptr` (the oldest)."""
     data = jax.tree.map(
-        lambda store, x: jax.lax.dynamic_update_index_in_dim(store, x.astype(store.dtype), buf.ptr, 1),
+        lambda store, x: jax.lax.dynamic_update_index_in_dim(
+            store, x.astype(store.dtype), buf.ptr, 1
+        ),
         buf.data,
         tr,
     )

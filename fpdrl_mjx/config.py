@@ -170,7 +170,11 @@ def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> N
         need(getattr(cfg, f) > 0, f, "an integer > 0")
     for f in ("updates_per_step", "policy_delay", "flow_steps", "d_model", "num_layers"):
         need(getattr(cfg, f) >= 1, f, "an integer >= 1")
-    need(cfg.num_heads >= 1 and cfg.d_model % cfg.num_heads == 0, "num_heads", "a divisor of --d-model")
+    need(
+        cfg.num_heads >= 1 and cfg.d_model % cfg.num_heads == 0,
+        "num_heads",
+        "a divisor of --d-model",
+    )
     need(cfg.num_quantiles >= 1, "num_quantiles", "an integer >= 1")
     need(cfg.hutchinson_probes >= 1, "hutchinson_probes", "an integer >= 1")
     need(cfg.auto_exact_max_dim >= 0, "auto_exact_max_dim", "an integer >= 0")
@@ -205,7 +209,9 @@ def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> N
         need(getattr(cfg, f) > 0, f, "a number > 0")
     need(cfg.max_grad_norm is None or cfg.max_grad_norm > 0, "max_grad_norm", "a number > 0")
     need(cfg.reward_scale > 0, "reward_scale", "a number > 0")
-    need(all(h >= 1 for h in cfg.critic_hidden) and cfg.critic_hidden, "critic_hidden", "sizes >= 1")
+    need(
+        all(h >= 1 for h in cfg.critic_hidden) and cfg.critic_hidden, "critic_hidden", "sizes >= 1"
+    )
     need(all(h >= 1 for h in cfg.actor_hidden) and cfg.actor_hidden, "actor_hidden", "sizes >= 1")
     need(cfg.log_every > 0, "log_every", "an integer > 0")
     need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")

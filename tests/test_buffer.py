@@ -9,7 +9,7 @@ import numpy as np
 from fpdrl_mjx import buffer
 from fpdrl_mjx.types import Transition
 
-E, CAP, O, A = 3, 5, 2, 1
+E, CAP, OBS, A = 3, 5, 2, 1
 
 
 def step_transition(t: int) -> Transition:
@@ -26,7 +26,7 @@ def step_transition(t: int) -> Transition:
 
 
 def test_insert_matches_list_model_through_wraparound():
-    buf = buffer.init(E, CAP, O, A)
+    buf = buffer.init(E, CAP, OBS, A)
     model = [collections.deque(maxlen=CAP) for _ in range(E)]
     insert = jax.jit(buffer.insert)
     for t in range(2 * CAP + 2):
@@ -47,7 +47,7 @@ def test_insert_matches_list_model_through_wraparound():
 
 
 def test_sample_draws_only_stored_rows_uniformly():
-    buf = buffer.init(E, CAP, O, A)
+    buf = buffer.init(E, CAP, OBS, A)
     for t in range(3):  # partly filled: 3 of 5 columns
         buf = buffer.insert(buf, step_transition(t))
     batch = jax.jit(buffer.sample, static_argnums=2)(buf, jax.random.PRNGKey(0), 30_000)
@@ -62,8 +62,8 @@ def test_sample_draws_only_stored_rows_uniformly():
 
 def test_sample_cost_does_not_depend_on_capacity():
     # The sampled program gathers batch rows; its HLO has no op over the capacity axis.
-    small = buffer.init(4, 8, O, A)
-    large = buffer.init(4, 8192, O, A)
+    small = buffer.init(4, 8, OBS, A)
+    large = buffer.init(4, 8192, OBS, A)
     key = jax.random.PRNGKey(0)
     cost = []
     for b in (small, large):

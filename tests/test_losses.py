@@ -1,7 +1,7 @@
 """Losses against brute-force numpy loops and hand-worked values."""
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 
 from fpdrl_mjx import losses
 
@@ -34,7 +34,9 @@ def test_quantile_huber_mask_drops_rows():
     rng = np.random.default_rng(1)
     pred, target = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
     valid = np.array([1, 0, 1, 0], np.float32)
-    got = float(losses.quantile_huber_loss(jnp.asarray(pred), jnp.asarray(target), 1.0, jnp.asarray(valid)))
+    got = float(
+        losses.quantile_huber_loss(jnp.asarray(pred), jnp.asarray(target), 1.0, jnp.asarray(valid))
+    )
     want = brute_quantile_huber(pred[[0, 2]], target[[0, 2]], 1.0)
     np.testing.assert_allclose(got, want, rtol=1e-5)
 
@@ -46,7 +48,9 @@ def test_quantile_loss_minimiser_is_the_quantiles():
     N = 4
     taus = (np.arange(N) + 0.5) / N
     best = np.quantile(y, taus)
-    loss = lambda th: float(losses.quantile_huber_loss(jnp.asarray(th)[None], jnp.asarray(y)[None], 0.01))
+    loss = lambda th: float(
+        losses.quantile_huber_loss(jnp.asarray(th)[None], jnp.asarray(y)[None], 0.01)
+    )
     base = loss(best)
     for i in range(N):
         for eps in (-0.05, 0.05):
@@ -60,7 +64,9 @@ def test_taus():
 
 
 def test_combine_target_critics():
-    out = np.array([[[1.0, 5.0], [0.0, 0.0]], [[2.0, 2.0], [-1.0, 3.0]]], np.float32)  # [2, B=2, N=2]
+    out = np.array(
+        [[[1.0, 5.0], [0.0, 0.0]], [[2.0, 2.0], [-1.0, 3.0]]], np.float32
+    )  # [2, B=2, N=2]
     q = np.asarray(losses.combine_target_critics(jnp.asarray(out), True))
     # sample 0: means 3 vs 2 -> critic 1; sample 1: means 0 vs 1 -> critic 0
     np.testing.assert_array_equal(q, [[2.0, 2.0], [0.0, 0.0]])

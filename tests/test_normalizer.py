@@ -28,4 +28,6 @@ def test_weighted_rows_are_ignored():
 def test_normalize_and_disabled():
     ns = normalizer.update(normalizer.init(1), jnp.array([[0.0], [2.0]]))
     np.testing.assert_allclose(np.asarray(normalizer.normalize(ns, jnp.array([[3.0]]))), [[2.0]])
-    np.testing.assert_allclose(np.asarray(normalizer.normalize(ns, jnp.array([[3.0]]), False)), [[3.0]])
+    np.testing.assert_allclose(
+        np.asarray(normalizer.normalize(ns, jnp.array([[3.0]]), False)), [[3.0]]
+    )

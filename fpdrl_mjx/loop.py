@@ -1,0 +1,310 @@
+"""The compiled training loop: train_chunk = one lax.scan of act -> step -> insert -> G updates.
+
+Everything here is pure: `build(cfg, env)` returns the jitted functions, closed over the static
+config and the network definitions, never over mutable globals. The actor and critic kinds are
+values passed in (flow | gaussian, quantile | mean), not copies of the loop.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from fpdrl_mjx import buffer as replay
+from fpdrl_mjx import losses, normalizer
+from fpdrl_mjx.config import Config
+from fpdrl_mjx.networks import Actor, Critic, make_critic, make_flow_actor, make_gaussian_actor
+from fpdrl_mjx.types import LearnerState, NormState, TrainState, Transition
+
+Metrics = dict[str, jax.Array]
+
+# Per-update metrics, averaged over the updates of a chunk.
+UPDATE_KEYS = (
+    "critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean", "quantile_spread",
+    "critic_grad_norm", "actor_grad_norm", "finite",
+)  # fmt: skip
+
+
+def make_actor(cfg: Config, action_size: int) -> Actor:
+    if cfg.actor == "flow":
+        return make_flow_actor(
+            action_size,
+            flow_steps=cfg.flow_steps,
+            d_model=cfg.d_model,
+            num_layers=cfg.num_layers,
+            num_heads=cfg.num_heads,
+            trace=cfg.trace,
+            hutchinson_probes=cfg.hutchinson_probes,
+            auto_exact_max_dim=cfg.auto_exact_max_dim,
+            obs_hidden=cfg.actor_hidden[:1],
+        )
+    return make_gaussian_actor(action_size, hidden=cfg.actor_hidden)
+
+
+def make_critic_for(cfg: Config) -> Critic:
+    n_out = cfg.num_quantiles if cfg.critic == "quantile" else 1
+    return make_critic(n_out, hidden=cfg.critic_hidden)
+
+
+def make_optimizer(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:
+    adam = optax.adam(lr)
+    return (
+        adam
+        if max_grad_norm is None
+        else optax.chain(optax.clip_by_global_norm(max_grad_norm), adam)
+    )
+
+
+@dataclass(frozen=True)
+class Programs:
+    """The compiled pieces of one run. `trace_counts` counts how often each was traced."""
+
+    init: Callable[[jax.Array], TrainState]
+    train_chunk: Callable[[TrainState], tuple[TrainState, Metrics]]
+    policy_mode: Callable[[Any, NormState, jax.Array], jax.Array]  # deterministic action
+    policy_sample: Callable[[Any, NormState, jax.Array, jax.Array], jax.Array]
+    actor: Actor
+    critic: Critic
+    trace_counts: dict[str, int]
+
+
+def build(cfg: Config, env: Any) -> Programs:
+    """Build (not yet compile) the init and train_chunk programs for `cfg` on `env`."""
+    obs_size, act_size = env.obs_size, env.action_size
+    actor = make_actor(cfg, act_size)
+    critic = make_critic_for(cfg)
+    actor_tx = make_optimizer(cfg.actor_lr, cfg.max_grad_norm)
+    critic_tx = make_optimizer(cfg.critic_lr, cfg.max_grad_norm)
+    alpha_tx = optax.adam(cfg.alpha_lr)
+    distributional = cfg.critic == "quantile"
+    target_entropy = cfg.target_entropy_for(act_size)
+    start_iters = cfg.learning_starts_iters()
+    trace_counts = {"init": 0, "train_chunk": 0}
+
+    def norm(ns: NormState, obs: jax.Array) -> jax.Array:
+        return normalizer.normalize(ns, obs, cfg.normalize_obs)
+
+    # ---------------------------------------------------------------- init
+    def init(key: jax.Array) -> TrainState:
+        trace_counts["init"] += 1
+        k_actor, k_critic, k_env, k_loop = jax.random.split(key, 4)
+        obs0 = jnp.zeros((1, obs_size), jnp.float32)
+        act0 = jnp.zeros((1, act_size), jnp.float32)
+        actor_params = actor.init(k_actor, obs0)
+        critic_params = critic.init(k_critic, obs0, act0)
+        log_alpha = jnp.asarray(math.log(cfg.init_alpha), jnp.float32)
+        learner = LearnerState(
+            actor=actor_params,
+            critic=critic_params,
+            target_critic=jax.tree.map(jnp.copy, critic_params),
+            actor_opt=actor_tx.init(actor_params),
+            critic_opt=critic_tx.init(critic_params),
+            alpha_opt=alpha_tx.init(log_alpha),
+            log_alpha=log_alpha,
+            num_updates=jnp.zeros((), jnp.int32),
+        )
+        return TrainState(
+            learner=learner,
+            obs_norm=normalizer.init(obs_size),
+            buffer=replay.init(cfg.num_envs, cfg.buffer_per_env(), obs_size, act_size),
+            env=env.reset(k_env, cfg.num_envs),
+            key=k_loop,
+            env_steps=jnp.zeros((), jnp.int32),
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    # ---------------------------------------------------------------- one gradient update
+    def update(
+        ls: LearnerState, batch: Transition, ns: NormState, key: jax.Array
+    ) -> tuple[LearnerState, Metrics]:
+        k_next, k_pi = jax.random.split(key)
+        obs, next_obs = norm(ns, batch.obs), norm(ns, batch.next_obs)
+        valid = batch.valid
+        alpha = jnp.exp(ls.log_alpha)
+
+        # Critic: quantile Huber (or MSE) towards the entropy-augmented target.
+        next_action, next_logp = actor.sample(ls.actor, next_obs, k_next)
+        next_values = losses.combine_target_critics(
+            critic.apply(ls.target_critic, next_obs, next_action), distributional
+        )
+        y = losses.soft_target(
+            batch.reward * cfg.reward_scale, batch.terminated, next_values, next_logp, alpha,
+            cfg.gamma,
+        )  # fmt: skip
+
+        def critic_objective(params: Any) -> tuple[jax.Array, jax.Array]:
+            pred = critic.apply(params, obs, batch.action)  # [2, B, N]
+            return losses.critic_loss(pred, y, distributional, cfg.kappa, valid), pred
+
+        (c_loss, pred), c_grad = jax.value_and_grad(critic_objective, has_aux=True)(ls.critic)
+        c_updates, critic_opt = critic_tx.update(c_grad, ls.critic_opt, ls.critic)
+        critic_params = optax.apply_updates(ls.critic, c_updates)
+
+        # Actor and temperature, every policy_delay critic updates.
+        def policy_step(_: None) -> tuple[Any, Any, jax.Array, Any, Metrics]:
+            def actor_objective(params: Any) -> tuple[jax.Array, jax.Array]:
+                action, logp = actor.sample(params, obs, k_pi)
+                q = critic.apply(critic_params, obs, action)
+                return losses.actor_loss(q, logp, alpha, valid), logp
+
+            (a_loss, logp), a_grad = jax.value_and_grad(actor_objective, has_aux=True)(ls.actor)
+            a_updates, actor_opt = actor_tx.update(a_grad, ls.actor_opt, ls.actor)
+            actor_params = optax.apply_updates(ls.actor, a_updates)
+            al_loss, al_grad = jax.value_and_grad(losses.alpha_loss)(
+                ls.log_alpha, logp, target_entropy, valid
+            )
+            al_updates, alpha_opt = alpha_tx.update(al_grad, ls.alpha_opt, ls.log_alpha)
+            log_alpha = optax.apply_updates(ls.log_alpha, al_updates)
+            m = {
+                "actor_loss": a_loss,
+                "alpha_loss": al_loss,
+                "entropy": -losses.masked_mean(logp, valid),
+                "actor_grad_norm": optax.global_norm(a_grad),
+            }
+            return actor_params, actor_opt, log_alpha, alpha_opt, m
+
+        def no_policy_step(_: None) -> tuple[Any, Any, jax.Array, Any, Metrics]:
+            zero = jnp.zeros((), jnp.float32)
+            m = {"actor_loss": zero, "alpha_loss": zero, "entropy": zero, "actor_grad_norm": zero}
+            return ls.actor, ls.actor_opt, ls.log_alpha, ls.alpha_opt, m
+
+        if cfg.policy_delay == 1:
+            actor_params, actor_opt, log_alpha, alpha_opt, pm = policy_step(None)
+        else:
+            actor_params, actor_opt, log_alpha, alpha_opt, pm = jax.lax.cond(
+                ls.num_updates % cfg.policy_delay == 0, policy_step, no_policy_step, None
+            )
+
+        target = optax.incremental_update(critic_params, ls.target_critic, cfg.tau)
+        new = LearnerState(
+            actor=actor_params,
+            critic=critic_params,
+            target_critic=target,
+            actor_opt=actor_opt,
+            critic_opt=critic_opt,
+            alpha_opt=alpha_opt,
+            log_alpha=log_alpha,
+            num_updates=ls.num_updates + 1,
+        )
+        mean_q = jnp.mean(pred, axis=-1)  # [2, B]
+        spread = pred[..., -1] - pred[..., 0] if distributional else jnp.zeros_like(mean_q)
+        c_gnorm = optax.global_norm(c_grad)
+        m = {
+            "critic_loss": c_loss,
+            "alpha": alpha,
+            "q_mean": losses.masked_mean(jnp.mean(mean_q, axis=0), valid),
+            "quantile_spread": losses.masked_mean(jnp.mean(spread, axis=0), valid),
+            "critic_grad_norm": c_gnorm,
+            **pm,
+        }
+        finite = jnp.all(jnp.stack([jnp.isfinite(v) for v in m.values()]))
+        m["finite"] = finite.astype(jnp.float32)
+        return new, m
+
+    def updates(
+        ls: LearnerState, buf: replay.Buffer, ns: NormState, key: jax.Array
+    ) -> tuple[LearnerState, Metrics]:
+        def one(ls: LearnerState, k: jax.Array) -> tuple[LearnerState, Metrics]:
+            k_batch, k_upd = jax.random.split(k)
+            return update(ls, replay.sample(buf, k_batch, cfg.batch_size), ns, k_upd)
+
+        ls, ms = jax.lax.scan(one, ls, jax.random.split(key, cfg.updates_per_step))
+        return ls, jax.tree.map(jnp.mean, ms)
+
+    def no_updates(
+        ls: LearnerState, buf: replay.Buffer, ns: NormState, key: jax.Array
+    ) -> tuple[LearnerState, Metrics]:
+        m = {k: jnp.zeros((), jnp.float32) for k in UPDATE_KEYS}
+        m["finite"] = jnp.ones((), jnp.float32)
+        return ls, m
+
+    # ---------------------------------------------------------------- acting
+    def policy_sample(actor_params: Any, ns: NormState, obs: jax.Array, key: jax.Array):
+        return actor.sample(actor_params, norm(ns, obs), key)[0]
+
+    def policy_mode(actor_params: Any, ns: NormState, obs: jax.Array) -> jax.Array:
+        return actor.mode(actor_params, norm(ns, obs))
+
+    # ---------------------------------------------------------------- one vectorised env step
+    def iteration(state: TrainState, _: None) -> tuple[TrainState, Metrics]:
+        key, k_act, k_upd = jax.random.split(state.key, 3)
+        obs = state.env.obs
+        action = jax.lax.cond(
+            state.iteration < start_iters,
+            lambda: jax.random.uniform(k_act, (cfg.num_envs, act_size), jnp.float32, -1.0, 1.0),
+            lambda: policy_sample(state.learner.actor, state.obs_norm, obs, k_act),
+        )
+        env_state = env.step(state.env, action)
+        tr = Transition(
+            obs=obs,
+            action=action,
+            reward=env_state.reward,
+            next_obs=env_state.next_obs,
+            terminated=env_state.terminated.astype(jnp.float32),
+            valid=(~env_state.nan).astype(jnp.float32),
+        )
+        buf = replay.insert(state.buffer, tr)
+        ns = normalizer.update(state.obs_norm, obs) if cfg.normalize_obs else state.obs_norm
+        learn = state.iteration + 1 >= start_iters
+        learner, um = jax.lax.cond(learn, updates, no_updates, state.learner, buf, ns, k_upd)
+
+        done = (env_state.terminated | env_state.truncated).astype(jnp.float32)
+        m = {
+            **um,
+            "learned": learn.astype(jnp.float32),
+            "episodes": jnp.sum(done),
+            "return_sum": jnp.sum(done * env_state.done_return),
+            "length_sum": jnp.sum(done * env_state.done_length.astype(jnp.float32)),
+            "terminations": jnp.sum(env_state.terminated.astype(jnp.float32)),
+            "nan_resets": jnp.sum(env_state.nan.astype(jnp.float32)),
+            "reward_mean": jnp.mean(env_state.reward),
+        }
+        new_state = TrainState(
+            learner=learner,
+            obs_norm=ns,
+            buffer=buf,
+            env=env_state,
+            key=key,
+            env_steps=state.env_steps + cfg.num_envs,
+            iteration=state.iteration + 1,
+        )
+        return new_state, m
+
+    def train_chunk(state: TrainState) -> tuple[TrainState, Metrics]:
+        trace_counts["train_chunk"] += 1
+        state, ms = jax.lax.scan(iteration, state, None, length=cfg.iters_per_chunk())
+        return state, summarize(ms)
+
+    return Programs(
+        init=jax.jit(init),
+        train_chunk=jax.jit(train_chunk, donate_argnums=0),
+        policy_mode=jax.jit(policy_mode),
+        policy_sample=jax.jit(policy_sample),
+        actor=actor,
+        critic=critic,
+        trace_counts=trace_counts,
+    )
+
+
+def summarize(ms: Metrics) -> Metrics:
+    """Reduce per-iteration metrics [T] to one value each for the chunk."""
+    learned = ms["learned"]
+    n_learn = jnp.sum(learned)
+    out = {k: jnp.sum(ms[k] * learned) / jnp.maximum(n_learn, 1.0) for k in UPDATE_KEYS}
+    # A chunk is finite only if every update in it was (no averaging away of a NaN).
+    out["finite"] = jnp.all(jnp.where(learned > 0, ms["finite"] > 0, True)).astype(jnp.float32)
+    episodes = jnp.sum(ms["episodes"])
+    out["episodes"] = episodes
+    out["train_return"] = jnp.where(episodes > 0, jnp.sum(ms["return_sum"]) / episodes, jnp.nan)
+    out["train_length"] = jnp.where(episodes > 0, jnp.sum(ms["length_sum"]) / episodes, jnp.nan)
+    out["terminations"] = jnp.sum(ms["terminations"])
+    out["nan_resets"] = jnp.sum(ms["nan_resets"])
+    out["reward_mean"] = jnp.mean(ms["reward_mean"])
+    out["learning_iters"] = n_learn
+    return out

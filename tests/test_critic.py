@@ -1,0 +1,37 @@
+"""Ensembled critics: output shape, independent inits, vmapped apply == per-critic apply."""
+
+import jax
+import numpy as np
+import pytest
+
+from fpdrl_mjx.networks.critic import CriticNet, make_critic
+
+OBS_DIM, ACT_DIM, B = 5, 3, 7
+HIDDEN = (32, 32, 32)
+
+
+@pytest.mark.parametrize("num_outputs,num_critics", [(25, 2), (1, 2), (4, 3)])
+def test_critic_ensemble(num_outputs, num_critics):
+    critic = make_critic(num_outputs, hidden=HIDDEN, num_critics=num_critics)
+    obs = jax.random.normal(jax.random.key(0), (B, OBS_DIM))
+    act = jax.random.uniform(jax.random.key(1), (B, ACT_DIM), minval=-1.0, maxval=1.0)
+    params = critic.init(jax.random.key(2), obs, act)
+    for leaf in jax.tree_util.tree_leaves(params):
+        assert leaf.shape[0] == num_critics  # every leaf is stacked over critics
+
+    out = jax.jit(critic.apply)(params, obs, act)
+    assert out.shape == (num_critics, B, num_outputs)
+
+    net = CriticNet(num_outputs=num_outputs, hidden=HIDDEN)
+    per_critic = []
+    for i in range(num_critics):
+        p_i = jax.tree_util.tree_map(lambda x, i=i: x[i], params)
+        per_critic.append(np.asarray(net.apply(p_i, obs, act)))
+        # Independent inits: every critic's weights differ from the first one's.
+        if i:
+            p_0 = jax.tree_util.tree_map(lambda x: x[0], params)
+            k_i = p_i["params"]["Dense_0"]["kernel"]
+            assert not np.allclose(k_i, p_0["params"]["Dense_0"]["kernel"])
+    np.testing.assert_allclose(np.asarray(out), np.stack(per_critic), rtol=1e-5, atol=1e-6)
+    for i in range(1, num_critics):
+        assert not np.allclose(per_critic[i], per_critic[0])  # the critics' outputs differ too

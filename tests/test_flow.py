@@ -1,0 +1,310 @@
+"""Flow actor: Euler sampler densities vs closed forms, Hutchinson unbiasedness, actor contract."""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fpdrl_mjx.networks.flow import (
+    FlowVelocityNet,
+    euler_step_density,
+    flow_integrate,
+    flow_sample_and_logprob,
+    make_flow_actor,
+    resolve_trace,
+    tanh_squash,
+)
+
+# Small network: keeps every compile in this file short on 2 CPU cores.
+SMALL = dict(d_model=16, num_layers=1, num_heads=2, obs_hidden=(32,))
+OBS_DIM = 5
+KEY0 = jax.random.key(0)  # probe key; unused by the deterministic trace modes
+
+
+def _affine_field(d: int, seed: int):
+    """v(t, a) = A a + b + t c, fixed random small A; returns (v, A, b, c), the latter float64."""
+    rng = np.random.default_rng(seed)
+    A = 0.4 * rng.standard_normal((d, d))
+    b = 0.3 * rng.standard_normal(d)
+    c = 0.3 * rng.standard_normal(d)
+    Aj, bj, cj = (jnp.asarray(x, jnp.float32) for x in (A, b, c))
+    return (lambda t, a: Aj @ a + bj + t * cj), A, b, c
+
+
+def _np_gauss_logpdf(x, mean, cov):
+    diff = x - mean
+    _, logdet = np.linalg.slogdet(2 * np.pi * cov)
+    return -0.5 * diff @ np.linalg.solve(cov, diff) - 0.5 * logdet
+
+
+@pytest.mark.parametrize("d,K", [(2, 4), (3, 3)])
+def test_affine_logdet_is_exact_gaussian_density(d, K):
+    """Affine field => Euler map u = M a0 + c, u ~ N(c, M M^T); 'logdet' must give that density."""
+    v, A, b, c = _affine_field(d, seed=d)
+    dt = 1.0 / K
+    # Closed form in float64: each step is a -> (I + dt A) a + dt (b + t_i c).
+    M, off = np.eye(d), np.zeros(d)
+    for i in range(K):
+        step = np.eye(d) + dt * A
+        M, off = step @ M, step @ off + dt * (b + (i / K) * c)
+    cov = M @ M.T
+    key = jax.random.key(0)
+    f = jax.jit(lambda a0: flow_sample_and_logprob(v, a0, key, flow_steps=K, trace="logdet"))
+    for a0 in np.random.default_rng(1).standard_normal((5, d)):
+        u, logp = f(jnp.asarray(a0, jnp.float32))
+        np.testing.assert_allclose(np.asarray(u), M @ a0 + off, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(float(logp), _np_gauss_logpdf(M @ a0 + off, off, cov), atol=1e-5)
+
+
+@pytest.mark.parametrize("d,K", [(2, 4), (3, 3)])
+def test_affine_exact_trace_matches_numpy(d, K):
+    """'exact' integrates the continuous-time trace: log N(a0) - sum_i dt Tr(A) = ... - Tr(A)."""
+    v, A, _, _ = _affine_field(d, seed=d)
+    a0 = np.random.default_rng(2).standard_normal(d)
+    _, logp = flow_sample_and_logprob(
+        v, jnp.asarray(a0, jnp.float32), jax.random.key(0), flow_steps=K, trace="exact"
+    )
+    expected = -0.5 * a0 @ a0 - 0.5 * d * math.log(2 * math.pi) - np.trace(A)
+    np.testing.assert_allclose(float(logp), expected, atol=1e-5)
+
+
+def test_logdet_density_matches_histogram_1d():
+    """Nonlinear monotone 1-D flow: the 'logdet' density predicts the samples' histogram.
+
+    Model side: exp(logp) along the sampler's own outputs for a fine a0 grid (u is monotone in a0)
+    gives the density curve, integrated per histogram bin (no binning bias). Data side: 10^5
+    samples. The continuous-time 'exact' trace is NOT the density of the K=4 Euler sampler, and
+    the test checks it is visibly off, so it really discriminates.
+    """
+    K = 4
+    v = lambda t, a: 0.8 * jnp.sin(2.0 * a) + t * a  # step slope >= 1 - 1.6 dt > 0: invertible
+    run = {
+        tr: jax.jit(
+            jax.vmap(lambda x, tr=tr: flow_sample_and_logprob(v, x, KEY0, flow_steps=K, trace=tr))
+        )
+        for tr in ("logdet", "exact")
+    }
+    n = 100_000
+    u, _ = run["logdet"](jax.random.normal(jax.random.key(0), (n, 1), jnp.float32))
+    counts, edges = np.histogram(np.asarray(u[:, 0], np.float64), bins=60)
+    freq = counts / n
+    keep = counts >= 400  # ~5% relative noise or better per kept bin
+    assert keep.sum() >= 20
+
+    grid = jnp.linspace(-6.0, 6.0, 40001, dtype=jnp.float32)[:, None]  # a0 grid
+    errors = {}
+    for tr, f in run.items():
+        ug, lg = f(grid)
+        ug, pg = np.asarray(ug[:, 0], np.float64), np.exp(np.asarray(lg, np.float64))
+        assert np.all(np.diff(ug) > 0)
+        cdf = np.concatenate([[0.0], np.cumsum(0.5 * (pg[1:] + pg[:-1]) * np.diff(ug))])
+        mass = np.diff(np.interp(edges, ug, cdf))  # model probability of each bin
+        errors[tr] = (np.abs(mass[keep] - freq[keep]) / freq[keep]).mean()
+        if tr == "logdet":
+            assert abs(cdf[-1] - 1.0) < 1e-3  # a proper density of u
+    assert errors["logdet"] < 0.05, errors  # measured ~0.02 (sampling noise)
+    assert errors["exact"] > 0.08, errors  # measured ~0.16 (Euler vs continuous-time trace)
+
+
+def _nonlinear_field_6d():
+    rng = np.random.default_rng(3)
+    W = jnp.asarray(rng.standard_normal((6, 6)), jnp.float32)
+    D = jnp.asarray(rng.uniform(0.5, 1.5, 6), jnp.float32)
+    # Sizeable off-diagonal Jacobian (W) so single probes really are noisy.
+    return lambda t, a: D * a + jnp.tanh(W @ a + t) + 0.3 * jnp.sin(a) * (1 + t)
+
+
+def test_hutchinson_mean_matches_exact_trace():
+    v = _nonlinear_field_6d()
+    a = jax.random.normal(jax.random.key(4), (6,))
+    t, dt = jnp.float32(0.25), 0.25
+    est = lambda k: euler_step_density(v, t, a, dt, k, trace="hutchinson")[1]
+    keys = jax.random.split(jax.random.key(5), 4000)
+    samples = np.asarray(jax.jit(jax.vmap(est))(keys))
+    _, exact = euler_step_density(v, t, a, dt, None, trace="exact")
+    exact = float(exact)
+    np.testing.assert_allclose(
+        float(np.asarray(jax.jacfwd(v, 1)(t, a)).trace()) * dt, exact, rtol=1e-5
+    )
+    assert samples.std() > 0.05 * abs(exact)  # genuinely stochastic, not the exact trace
+    assert abs(samples.mean() - exact) < 0.03 * abs(exact)
+    # P probes average P single-probe estimates: same mean, and variance divided by ~P.
+    est8 = lambda k: euler_step_density(v, t, a, dt, k, trace="hutchinson", hutchinson_probes=8)[1]
+    s8 = np.asarray(jax.jit(jax.vmap(est8))(keys[:1000]))
+    assert abs(s8.mean() - exact) < 0.03 * abs(exact)
+    assert s8.var() < samples.var() / 4
+
+
+def test_hutchinson_logprob_unbiased_along_flow():
+    """With a0 fixed, the Hutchinson log p(u) averaged over probe keys equals the exact one."""
+    v = _nonlinear_field_6d()
+    a0 = jax.random.normal(jax.random.key(6), (6,))
+    run = lambda k, tr: flow_sample_and_logprob(v, a0, k, flow_steps=4, trace=tr)
+    u_ex, lp_ex = run(jax.random.key(0), "exact")
+    keys = jax.random.split(jax.random.key(7), 2000)
+    u_h, lp_h = jax.jit(jax.vmap(lambda k: run(k, "hutchinson")))(keys)
+    np.testing.assert_allclose(np.asarray(u_h), np.broadcast_to(u_ex, u_h.shape), rtol=1e-6)
+    lp_h = np.asarray(lp_h)
+    sem = lp_h.std() / math.sqrt(len(lp_h))
+    assert abs(lp_h.mean() - float(lp_ex)) < 4 * sem + 1e-3
+
+
+def test_flow_integrate_matches_sampler_path():
+    v, _, _, _ = _affine_field(3, seed=3)
+    a0 = jnp.asarray([0.3, -1.0, 0.5], jnp.float32)
+    u1 = flow_integrate(v, a0, flow_steps=5)
+    u2, _ = flow_sample_and_logprob(v, a0, jax.random.key(0), flow_steps=5, trace="exact")
+    np.testing.assert_allclose(np.asarray(u1), np.asarray(u2), rtol=1e-6)
+
+
+def test_tanh_squash_integrates_to_one_and_is_stable():
+    """Gaussian-through-tanh in 1-D: density on (-1, 1) from the actor's formula integrates to 1."""
+    for m, s in [(0.0, 1.0), (0.7, 0.5), (-1.5, 0.9)]:
+        u = np.linspace(m - 10 * s, m + 10 * s, 40001)
+        logp_u = -0.5 * ((u - m) / s) ** 2 - math.log(s) - 0.5 * math.log(2 * math.pi)
+        _, logp = tanh_squash(
+            jnp.asarray(u[:, None], jnp.float32), jnp.asarray(logp_u, jnp.float32)
+        )
+        x = np.tanh(u)  # quadrature over the action grid x in (-1, 1)
+        mass = np.trapezoid(np.exp(np.asarray(logp, np.float64)), x)
+        assert abs(mass - 1.0) < 1e-3, (m, s, mass)
+    # Saturated tanh: the naive log(1 - tanh^2) is -inf here; the stable form stays finite.
+    big = jnp.asarray([[20.0], [-30.0]], jnp.float32)
+    _, lp = tanh_squash(big, jnp.zeros(2))
+    np.testing.assert_allclose(
+        np.asarray(lp), [-2 * (math.log(2) - 20), -2 * (math.log(2) - 30)], rtol=1e-6
+    )
+
+
+def test_resolve_trace():
+    assert resolve_trace("auto", 6) == "exact"
+    assert resolve_trace("auto", 7) == "hutchinson"
+    assert resolve_trace("auto", 3, auto_exact_max_dim=2) == "hutchinson"
+    assert resolve_trace("logdet", 17) == "logdet"
+    with pytest.raises(ValueError):
+        resolve_trace("bogus", 3)
+
+
+def _obs(batch=8, seed=0):
+    return jax.random.normal(jax.random.key(seed), (batch, OBS_DIM))
+
+
+def _cfg(num_layers: int) -> dict:
+    # num_layers=0 (no Transformer block) compiles ~3x faster and still gives a nonlinear v(a)
+    # (through the LayerNorm), which is all the trace-mode plumbing tests need.
+    return {**SMALL, "num_layers": num_layers}
+
+
+@functools.cache
+def _params(d: int, num_layers: int):
+    """Params depend only on the architecture (not K or trace), so tests share one init each."""
+    return make_flow_actor(d, **_cfg(num_layers)).init(jax.random.key(1), _obs())
+
+
+def _sq_norm(tree) -> float:
+    return float(sum(jnp.sum(x**2) for x in jax.tree_util.tree_leaves(tree)))
+
+
+@pytest.mark.parametrize(
+    "d,trace,K,num_layers", [(3, "exact", 4, 1), (8, "hutchinson", 2, 0), (2, "logdet", 1, 0)]
+)
+def test_flow_actor_contract(d, trace, K, num_layers):
+    actor = make_flow_actor(d, flow_steps=K, trace=trace, **_cfg(num_layers))
+    obs = _obs()
+    params = _params(d, num_layers)
+    sample = jax.jit(actor.sample)
+    act, logp = sample(params, obs, jax.random.key(2))
+    assert act.shape == (8, d) and logp.shape == (8,)
+    assert act.dtype == jnp.float32 and logp.dtype == jnp.float32
+    assert bool(jnp.all(jnp.abs(act) < 1.0)) and bool(jnp.all(jnp.isfinite(logp)))
+    act2, _ = sample(params, obs, jax.random.key(3))
+    assert not np.allclose(np.asarray(act), np.asarray(act2))  # stochastic in the key
+    # Near-identity init: u ~ a0, so (action, log_prob) are close to those of tanh(N(0, I)).
+    a0 = jax.random.normal(jax.random.split(jax.random.key(2))[0], (8, d))
+    _, lp_base = tanh_squash(a0, -0.5 * jnp.sum(a0**2, -1) - 0.5 * d * math.log(2 * math.pi))
+    np.testing.assert_allclose(np.asarray(act), np.tanh(np.asarray(a0)), atol=0.1)
+    np.testing.assert_allclose(np.asarray(logp), np.asarray(lp_base), atol=0.5)
+    mode = jax.jit(actor.mode)
+    m1, m2 = mode(params, obs), mode(params, obs)
+    assert m1.shape == (8, d) and np.array_equal(np.asarray(m1), np.asarray(m2))
+    assert bool(jnp.all(jnp.abs(m1) < 1.0))
+    if num_layers:  # without a block the action token never attends to the state token
+        assert not np.allclose(np.asarray(m1[0]), np.asarray(m1[1]))  # conditioned on the state
+
+
+def test_flow_actor_gradients():
+    """Reparameterised gradients of mean(log_prob) and mean(action) are finite and reach the
+    state encoder and the attention block (one jacrev = one compile for both objectives)."""
+    # K=1 keeps this (the file's costliest compile: 2nd-order autodiff through attention) short.
+    actor = make_flow_actor(3, flow_steps=1, trace="exact", **_cfg(1))
+    obs, params = _obs(), _params(3, 1)
+
+    def objectives(p):
+        act, logp = actor.sample(p, obs, jax.random.key(2))
+        return jnp.stack([jnp.mean(logp), jnp.mean(act)])
+
+    jac = jax.jit(jax.jacrev(objectives))(params)  # every leaf: [2, *leaf.shape]
+    for i in range(2):
+        g = jax.tree_util.tree_map(lambda x, i=i: x[i], jac)
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
+        assert _sq_norm(g) > 0
+        assert _sq_norm(g["params"]["obs_out"]) > 0 and _sq_norm(g["params"]["blocks_0"]) > 0
+
+
+@pytest.mark.parametrize("d,trace", [(8, "hutchinson"), (2, "logdet")])
+def test_flow_actor_gradients_other_traces(d, trace):
+    actor = make_flow_actor(d, flow_steps=2, trace=trace, **_cfg(0))
+    obs, params = _obs(), _params(d, 0)
+    g = jax.jit(jax.grad(lambda p: jnp.mean(actor.sample(p, obs, jax.random.key(2))[1])))(params)
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
+    assert _sq_norm(g["params"]["action_embed"]) > 0  # the trace term depends on the params
+
+
+@pytest.mark.parametrize("d,resolved", [(2, "exact"), (8, "hutchinson")])
+def test_auto_trace_dispatch(d, resolved):
+    obs = _obs()
+    auto = make_flow_actor(d, trace="auto", **_cfg(0))
+    explicit = make_flow_actor(d, trace=resolved, **_cfg(0))
+    other = make_flow_actor(d, trace="hutchinson" if resolved == "exact" else "exact", **_cfg(0))
+    # Scale the weights so the flow is clearly non-trivial and the modes' log-probs differ.
+    params = jax.tree_util.tree_map(lambda x: x * 30.0, _params(d, 0))
+    key = jax.random.key(1)
+    run = jax.jit(lambda p: [a.sample(p, obs, key)[1] for a in (auto, explicit, other)])
+    lp_auto, lp_explicit, lp_other = run(params)
+    np.testing.assert_allclose(lp_auto, lp_explicit, rtol=1e-6)
+    assert not np.allclose(lp_auto, lp_other, rtol=1e-4)
+
+
+def test_mode_is_zero_noise_flow():
+    """mode = tanh of the same Euler flow started at a0 = 0, rebuilt here from the module."""
+    d, K = 3, 3
+    actor = make_flow_actor(d, flow_steps=K, **_cfg(1))
+    obs = _obs()
+    params = jax.tree_util.tree_map(lambda x: x * 3.0, _params(d, 1))
+    net = FlowVelocityNet(action_dim=d, **_cfg(1))
+
+    @jax.jit
+    def both(p):
+        s_tok = net.apply(p, obs, method=FlowVelocityNet.encode_state)  # [B, d_model]
+        vel = lambda t, a, s: net.apply(p, t, a, s, method=FlowVelocityNet.velocity)
+        a = jnp.zeros((obs.shape[0], d))
+        for i in range(K):
+            a = a + jax.vmap(lambda ai, si, i=i: vel(jnp.float32(i / K), ai, si))(a, s_tok) / K
+        return actor.mode(p, obs), jnp.tanh(a)
+
+    m, by_hand = both(params)
+    np.testing.assert_allclose(m, by_hand, rtol=1e-5, atol=2e-5)
+
+
+def test_invalid_config():
+    with pytest.raises(ValueError):
+        make_flow_actor(2, flow_steps=0)
+    with pytest.raises(ValueError):
+        make_flow_actor(2, trace="nope")
+    with pytest.raises(ValueError):
+        make_flow_actor(2, d_model=10, num_heads=4)
+    with pytest.raises(ValueError):
+        make_flow_actor(8, hutchinson_probes=0)

@@ -1,0 +1,103 @@
+"""The compiled loop: one trace per run, stable carry types, determinism, learning on a toy task."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from fpdrl_mjx import loop
+from fpdrl_mjx.config import Config
+
+# Small networks keep CPU compile and step times low; the maths is the same.
+TINY = dict(
+    env="point", num_envs=4, batch_size=32, buffer_size=2048, learning_starts=64,
+    updates_per_step=2, log_every=64, total_steps=512, episode_length=50, d_model=16,
+    num_layers=1, num_heads=2, num_quantiles=8, critic_hidden=(32, 32), actor_hidden=(32,),
+    eval_episodes=2,
+)  # fmt: skip
+
+
+def tiny(**kw) -> Config:
+    return dataclasses.replace(Config(), **{**TINY, **kw})
+
+
+def leaves_equal(a, b) -> bool:
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+@pytest.fixture(scope="module")
+def point_programs():
+    cfg = tiny()
+    env = envs.make(cfg.env, episode_length=cfg.episode_length)
+    return cfg, env, loop.build(cfg, env)
+
+
+def test_state_types_stable_and_one_trace(point_programs):
+    cfg, env, progs = point_programs
+    state = progs.init(jax.random.PRNGKey(0))
+    spec0 = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), state
+    )
+    metrics = None
+    for _ in range(3):
+        state, metrics = progs.train_chunk(state)
+    spec1 = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), state
+    )
+    assert spec0 == spec1
+    assert progs.trace_counts["train_chunk"] == 1
+    assert int(state.env_steps) == 3 * cfg.steps_per_chunk()
+    m = jax.device_get(metrics)
+    assert m["finite"] == 1.0 and m["learning_iters"] == cfg.iters_per_chunk()
+    for k in ("critic_loss", "actor_loss", "alpha_loss", "q_mean"):
+        assert np.isfinite(m[k])
+    # Learning actually changed the actor and alpha moved away from its initial value.
+    assert not np.isclose(float(np.exp(state.learner.log_alpha)), cfg.init_alpha)
+    assert (
+        int(state.learner.num_updates)
+        == (3 * cfg.iters_per_chunk() - cfg.learning_starts_iters() + 1) * cfg.updates_per_step
+    )
+
+
+def test_same_seed_same_run_other_seed_differs(point_programs):
+    cfg, env, progs = point_programs
+    runs = []
+    for seed in (3, 3, 4):
+        s = progs.init(jax.random.PRNGKey(seed))
+        for _ in range(2):
+            s, m = progs.train_chunk(s)
+        runs.append((s.learner, jax.device_get(m)))
+    assert leaves_equal(runs[0][0], runs[1][0])
+    np.testing.assert_equal(runs[0][1], runs[1][1])  # NaN == NaN here (no episodes ended)
+    assert not leaves_equal(runs[0][0], runs[2][0])
+    assert progs.trace_counts["train_chunk"] == 1  # reusing the program across seeds
+
+
+def test_random_actions_until_learning_starts():
+    cfg = tiny(learning_starts=10_000, total_steps=10_000)
+    env = envs.make(cfg.env, episode_length=cfg.episode_length)
+    progs = loop.build(cfg, env)
+    s0 = progs.init(jax.random.PRNGKey(0))
+    before = jax.tree.map(np.asarray, s0.learner)
+    s1, m = progs.train_chunk(s0)
+    assert float(m["learning_iters"]) == 0
+    assert leaves_equal(before, s1.learner)  # no update before learning_starts
+    acts = np.asarray(s1.buffer.data.action[:, : int(s1.buffer.size)])
+    assert acts.min() < -0.8 and acts.max() > 0.8  # uniform in [-1, 1]
+
+
+@pytest.mark.parametrize(
+    "actor,critic", [("gaussian", "mean"), ("flow", "mean"), ("gaussian", "quantile")]
+)
+def test_ablation_combinations_run(actor, critic):
+    cfg = tiny(actor=actor, critic=critic, policy_delay=2)
+    env = envs.make(cfg.env, episode_length=cfg.episode_length)
+    progs = loop.build(cfg, env)
+    s, m = progs.train_chunk(progs.init(jax.random.PRNGKey(0)))
+    m = jax.device_get(m)
+    assert m["finite"] == 1.0 and np.isfinite(m["critic_loss"])
