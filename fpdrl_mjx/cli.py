@@ -1,42 +1,81 @@
-"""Command line: presets under flags, tyro parsing, one-line errors with exit codes."""
+"""Command line: presets under flags, tyro parsing, resume rules, one-line errors, exit codes."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 import warnings
+from pathlib import Path
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 
 
-def parse(argv: list[str]):
-    """Config from argv: the env's (or --preset's) preset first, then every flag given."""
-    import tyro
-
+def _pre_parse(argv: list[str]) -> argparse.Namespace:
     from fpdrl_mjx.config import Config
-    from fpdrl_mjx.presets import PRESETS, preset_for
 
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--env", default=Config.env)
     pre.add_argument("--preset", default=None)
+    pre.add_argument("--restore", default=None)
     known, _ = pre.parse_known_args(argv)
-    base = dataclasses.replace(Config(), **preset_for(known.env, known.preset))
+    return known
+
+
+def parse(argv: list[str]):
+    """Config from argv. New run: the env's (or --preset's) preset, then the flags given.
+    --restore RUN_DIR: the saved config, then the flags given, refusing shape-changing ones."""
+    import tyro
+
+    from fpdrl_mjx.config import FIXED_ON_RESTORE, Config, ConfigError, flag
+    from fpdrl_mjx.presets import PRESETS, preset_for
+
+    known = _pre_parse(argv)
+    saved = None
+    if known.restore is not None:
+        from fpdrl_mjx.checkpoint import find_run_dir
+
+        run_dir = find_run_dir(Path(known.restore))
+        saved = _saved_config(run_dir)
+        base = dataclasses.replace(saved, restore=str(run_dir))
+    else:
+        base = dataclasses.replace(Config(), **preset_for(known.env, known.preset))
     desc = (
         "Train FP-DRL on MJX tasks. Presets (--preset NAME; each env uses its own by default): "
         + "; ".join(
             f"{k}: " + ", ".join(f"{a}={b}" for a, b in v.items()) for k, v in PRESETS.items()
         )
     )
-    return tyro.cli(Config, default=base, args=argv, description=desc)
+    cfg = tyro.cli(Config, default=base, args=argv, description=desc)
+    if saved is not None:
+        for f in FIXED_ON_RESTORE:
+            if getattr(cfg, f) != getattr(saved, f):
+                raise ConfigError(
+                    f"{flag(f)}: cannot change on --restore (saved {getattr(saved, f)!r}, "
+                    f"got {getattr(cfg, f)!r})"
+                )
+        cfg = dataclasses.replace(cfg, restore=str(Path(known.restore)))
+    return cfg
+
+
+def _saved_config(run_dir: Path):
+    from fpdrl_mjx.config import Config, ConfigError
+
+    path = run_dir / "config.json"
+    try:
+        return Config.from_dict(json.loads(path.read_text()))
+    except (OSError, json.JSONDecodeError, TypeError) as e:
+        raise ConfigError(f"--restore: cannot read {path} ({type(e).__name__})") from None
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from fpdrl_mjx.checkpoint import CheckpointError
     from fpdrl_mjx.config import ConfigError
 
     try:
@@ -44,14 +83,18 @@ def main(argv: list[str] | None = None) -> int:
         from fpdrl_mjx import train as train_mod
 
         train_mod.check(cfg)
-        train_mod.train(cfg)
-    except ConfigError as e:
+        if cfg.eval_only:
+            out = train_mod.evaluate_checkpoint(cfg)
+            print(json.dumps(out) if cfg.json else _format_eval(out))
+        else:
+            train_mod.train(cfg)
+    except (ConfigError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:
         from fpdrl_mjx.train import Diverged
 
         if isinstance(e, Diverged):
@@ -59,3 +102,15 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_DIVERGED
         raise
     return 0
+
+
+def _format_eval(out: dict) -> str:
+    s = (
+        f"{out['env']} @ step {out['checkpoint_step']}: return {out['eval_return']:.2f} "
+        f"+- {out['eval_return_std']:.2f} (min {out['eval_return_min']:.2f}, "
+        f"max {out['eval_return_max']:.2f}), length {out['eval_length']:.1f}, "
+        f"{out['eval_episodes']} episodes"
+    )
+    if "video" in out:
+        s += f"\nvideo: {out['video']} ({out['video_frames']} frames)"
+    return s

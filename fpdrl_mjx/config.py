@@ -115,6 +115,28 @@ class Config:
     """Evaluate the policy's mode (flow from a0 = 0, Gaussian mean) instead of samples."""
     run_dir: str | None = None
     """Output folder (default runs/<env>-<actor>-<critic>-<seed>-<timestamp>)."""
+    checkpoint_every: int = 4_194_304
+    """Env steps between checkpoints (0: only at the end and on SIGINT/SIGTERM)."""
+    keep_checkpoints: int = 3
+    """How many of the newest checkpoints to keep."""
+    checkpoint_buffer: bool = True
+    """Save the replay buffer in checkpoints (--no-checkpoint-buffer: smaller, resume refills)."""
+
+    # --- run control (not part of the saved training config) ---
+    max_minutes: float | None = None
+    """Stop after this much training wall-clock (evaluate, checkpoint, exit 0); resumable."""
+    restore: str | None = None
+    """Continue the run in this RUN_DIR from its newest checkpoint, with its saved config."""
+    eval_only: bool = False
+    """With --restore: evaluate the saved policy on fresh envs instead of training."""
+    episodes: int | None = None
+    """With --eval-only: episodes to run (default --eval-episodes)."""
+    checkpoint_step: int | None = None
+    """With --restore: use the checkpoint of this env step instead of the newest."""
+    json: bool = False
+    """With --eval-only: print the result as one JSON object."""
+    video: str | None = None
+    """With --eval-only: render one episode of the policy to this .mp4 file."""
 
     # --- derived values (functions, never stored) ---
     def buffer_per_env(self) -> int:
@@ -136,11 +158,13 @@ class Config:
         return -float(action_size) if self.target_entropy is None else self.target_entropy
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The training config (run-control fields left out), as saved beside checkpoints."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in RUN_CONTROL}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
         names = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k != "version"}
         unknown = sorted(set(d) - names)
         if unknown:
             raise ConfigError(f"saved config has unknown fields {unknown}")
@@ -149,6 +173,24 @@ class Config:
             if k in d and d[k] is not None:
                 d[k] = tuple(d[k])
         return cls(**d)
+
+
+RUN_CONTROL = (
+    "max_minutes",
+    "restore",
+    "eval_only",
+    "episodes",
+    "checkpoint_step",
+    "json",
+    "video",
+)
+
+# Fields a resumed run may not change: they set the shapes of the saved state or the task.
+FIXED_ON_RESTORE = (
+    "env", "actor", "critic", "seed", "num_envs", "episode_length", "buffer_size", "flow_steps",
+    "d_model", "num_layers", "num_heads", "num_quantiles", "critic_hidden", "actor_hidden",
+    "normalize_obs", "max_grad_norm",
+)  # fmt: skip
 
 
 def flag(name: str) -> str:
@@ -216,3 +258,12 @@ def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> N
     need(cfg.log_every > 0, "log_every", "an integer > 0")
     need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")
     need(cfg.eval_episodes >= 1, "eval_episodes", "an integer >= 1")
+    need(cfg.max_minutes is None or cfg.max_minutes > 0, "max_minutes", "a number > 0")
+    need(cfg.checkpoint_every >= 0, "checkpoint_every", "an integer >= 0")
+    need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "an integer >= 1")
+    need(cfg.episodes is None or cfg.episodes >= 1, "episodes", "an integer >= 1")
+    for f in ("eval_only", "checkpoint_step", "video"):
+        on = getattr(cfg, f) not in (None, False)
+        need(not on or cfg.restore is not None, f, "to be used with --restore RUN_DIR")
+    need(cfg.video is None or cfg.eval_only, "video", "to be used with --eval-only")
+    need(cfg.video is None or cfg.video.endswith(".mp4"), "video", "a path ending in .mp4")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import sys
+import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,12 +14,16 @@ import numpy as np
 
 import envs
 from fpdrl_mjx import __version__, evaluate, loop
+from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.config import Config, ConfigError, validate
 from fpdrl_mjx.logger import MetricsWriter, Progress, log_line
 
+# Metrics that measure time, not learning: they differ between otherwise identical runs.
+TIMING_KEYS = ("wall_time_s", "env_steps_per_s", "updates_per_s")
+
 
 class Diverged(RuntimeError):
-    """Training produced a non-finite loss, gradient or parameter (exit status 3)."""
+    """Training produced a non-finite loss or gradient (exit status 3)."""
 
 
 @dataclass
@@ -31,6 +35,7 @@ class Result:
     records: list[dict[str, Any]] = field(default_factory=list)
     compile_s: float = 0.0
     last_eval: dict[str, float] | None = None
+    interrupted: bool = False
 
 
 def default_run_dir(cfg: Config) -> Path:
@@ -40,8 +45,7 @@ def default_run_dir(cfg: Config) -> Path:
 
 def describe_devices() -> str:
     devs = jax.devices()
-    kinds = sorted({d.device_kind for d in devs})
-    names = ", ".join(kinds)
+    names = ", ".join(sorted({d.device_kind for d in devs}))
     return f"JAX {jax.__version__} backend={jax.default_backend()} devices={len(devs)} ({names})"
 
 
@@ -49,10 +53,6 @@ def peak_memory_gb() -> float | None:
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     return None if peak is None else peak / 2**30
-
-
-def to_host(metrics: dict[str, Any]) -> dict[str, float]:
-    return {k: float(v) for k, v in jax.device_get(metrics).items()}
 
 
 def make_env(cfg: Config) -> Any:
@@ -63,101 +63,174 @@ def check(cfg: Config) -> None:
     validate(cfg, envs.names(), num_devices=1)
 
 
-def train(cfg: Config, *, quiet: bool = False, write: bool = True) -> Result:
-    """Train according to `cfg`; returns the final state and the logged records."""
+def eval_key(cfg: Config, env_steps: int) -> jax.Array:
+    """The evaluation key at `env_steps`: the same in a run, its resume and --eval-only."""
+    return jax.random.fold_in(jax.random.split(jax.random.PRNGKey(cfg.seed))[1], env_steps)
+
+
+def next_multiple(every: int, after: int) -> int | None:
+    return None if every <= 0 else (after // every + 1) * every
+
+
+class StopFlag:
+    """SIGINT/SIGTERM set a flag; the loop finishes its chunk, saves and exits cleanly."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> StopFlag:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[s] = signal.signal(s, self._handle)
+            except ValueError:  # not the main thread: signals stay with their owner
+                pass
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signal = signum
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = None) -> Result:
+    """Train according to `cfg` (resuming `cfg.restore` if set); returns the final state.
+
+    `stop_after_chunks` stops (with a checkpoint) after that many chunks of this call, as a
+    signal would: used by the resume tests.
+    """
     check(cfg)
-    run_dir = Path(cfg.run_dir) if cfg.run_dir else default_run_dir(cfg)
-    if write:
-        try:
-            run_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise ConfigError(f"--run-dir: cannot create {run_dir} ({e.strerror})") from None
+    resuming = cfg.restore is not None
+    run_dir = Path(cfg.restore if resuming else (cfg.run_dir or default_run_dir(cfg)))
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(
             json.dumps({**cfg.to_dict(), "version": __version__}, indent=2)
         )
+    except OSError as e:
+        raise ConfigError(f"--run-dir: cannot write to {run_dir} ({e.strerror})") from None
     say = (lambda msg: None) if quiet else log_line
     say(describe_devices())
     if jax.default_backend() == "cpu" and cfg.num_envs > 256:
         say(
             f"warning: --num-envs {cfg.num_envs} on CPU is a GPU workload; for a smoke run try "
-            "--preset smoke (or --num-envs 8 --batch-size 64 --total-steps 4000); "
+            "--preset smoke (--num-envs 8 --batch-size 64 --total-steps 4000); "
             "for CUDA: pip install -e '.[cuda]'"
         )
 
     env = make_env(cfg)
     programs = loop.build(cfg, env)
-    key = jax.random.PRNGKey(cfg.seed)
-    k_init, k_eval = jax.random.split(key)
+    k_init = jax.random.split(jax.random.PRNGKey(cfg.seed))[0]
+    ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints, save_buffer=cfg.checkpoint_buffer)
     t0 = time.perf_counter()
-    state = programs.init(k_init)
+    if resuming:
+        state = ckpt.restore(jax.eval_shape(programs.init, k_init), cfg.checkpoint_step)
+    else:
+        state = programs.init(k_init)
     chunk_fn = programs.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
-    policy = _eval_policy(cfg, programs)
-    eval_fn = evaluate.make_evaluate(env, cfg.eval_episodes, policy)
+    eval_fn = evaluate.make_evaluate(env, cfg.eval_episodes, eval_policy(cfg, programs))
 
+    start = int(state.env_steps)
     result = Result(state=None, run_dir=run_dir, compile_s=compile_s)
-    writer = MetricsWriter(run_dir) if write else None
-    progress = Progress(cfg.num_chunks() * cfg.steps_per_chunk(), enabled=not quiet)
+    writer = MetricsWriter(run_dir, resume=resuming, resume_step=start if resuming else None)
+    total = cfg.num_chunks() * cfg.steps_per_chunk()
+    progress = Progress(total, start_steps=start, enabled=not quiet)
     progress.compile_done(compile_s)
     say(
         f"{cfg.env}: obs {env.obs_size}, act {env.action_size} | {cfg.actor} actor + {cfg.critic} "
-        f"critic | {cfg.num_envs} envs x {cfg.iters_per_chunk()} steps per chunk, "
-        f"{cfg.num_chunks()} chunks | run dir {run_dir}"
+        f"critic | {cfg.num_envs} envs x {cfg.iters_per_chunk()} steps a chunk | "
+        + (f"resumed at step {start} | " if resuming else "")
+        + f"run dir {run_dir}"
     )
-    wall0 = time.perf_counter()
-    next_eval = cfg.eval_every if cfg.eval_every > 0 else None
+    wall0 = time.perf_counter() - (_last_wall_time(run_dir, start) if resuming else 0.0)
+    next_eval = next_multiple(cfg.eval_every, start)
+    next_ckpt = next_multiple(cfg.checkpoint_every, start)
+    env_steps = start
+    chunks_done = 0
+    t_start = time.perf_counter()
     try:
-        for chunk in range(cfg.num_chunks()):
-            t = time.perf_counter()
-            state, metrics = chunk_fn(state)
-            m = to_host(metrics)  # the one host sync per chunk
-            dt = time.perf_counter() - t
-            env_steps = int(state.env_steps)
-            if m["finite"] < 1.0:
-                bad = [k for k in loop.UPDATE_KEYS if not np.isfinite(m.get(k, 0.0))]
-                raise Diverged(
-                    f"training diverged: non-finite {', '.join(bad) or 'update'} in the chunk "
-                    f"ending at env step {env_steps}"
+        with StopFlag() as stop:
+            for _ in range(start // cfg.steps_per_chunk(), cfg.num_chunks()):
+                t = time.perf_counter()
+                state, metrics = chunk_fn(state)
+                m = {k: float(v) for k, v in jax.device_get(metrics).items()}  # one sync a chunk
+                dt = time.perf_counter() - t
+                env_steps = int(state.env_steps)
+                chunks_done += 1
+                if m["finite"] < 1.0:
+                    bad = [k for k in loop.UPDATE_KEYS if not np.isfinite(m.get(k, 0.0))]
+                    raise Diverged(
+                        f"training diverged: non-finite {', '.join(bad) or 'gradient'} in the "
+                        f"chunk ending at env step {env_steps}; the last checkpoint is kept"
+                    )
+                record: dict[str, Any] = {
+                    "env_steps": env_steps,
+                    "wall_time_s": time.perf_counter() - wall0,
+                    "env_steps_per_s": cfg.steps_per_chunk() / dt,
+                    "updates_per_s": m["learning_iters"] * cfg.updates_per_step / dt,
+                    **{k: v for k, v in m.items() if k != "learning_iters"},
+                }
+                out_of_time = cfg.max_minutes is not None and (
+                    time.perf_counter() - t_start > 60 * cfg.max_minutes
                 )
-            record: dict[str, Any] = {
-                "env_steps": env_steps,
-                "wall_time_s": time.perf_counter() - wall0,
-                "env_steps_per_s": cfg.steps_per_chunk() / dt,
-                "updates_per_s": m["learning_iters"] * cfg.updates_per_step / dt,
-                **{k: v for k, v in m.items() if k != "learning_iters"},
-            }
-            last = chunk == cfg.num_chunks() - 1
-            if last or (next_eval is not None and env_steps >= next_eval):
-                ev = run_eval(eval_fn, state, jax.random.fold_in(k_eval, env_steps))
-                record.update(ev)
-                result.last_eval = ev
-                while next_eval is not None and next_eval <= env_steps:
-                    next_eval += cfg.eval_every
-            result.records.append(record)
-            if writer:
+                last = env_steps >= total or out_of_time
+                stopping = stop.signal is not None or chunks_done == stop_after_chunks
+                if last or (next_eval is not None and env_steps >= next_eval):
+                    ev = run_eval(eval_fn, state, eval_key(cfg, env_steps))
+                    record.update(ev)
+                    result.last_eval = ev
+                    next_eval = next_multiple(cfg.eval_every, env_steps)
+                result.records.append(record)
                 writer.write(record)
-            progress.update(
-                env_steps,
-                {
-                    "env_steps_per_s": record["env_steps_per_s"],
-                    "updates_per_s": record["updates_per_s"],
-                    "eval_return": (result.last_eval or {}).get("eval_return"),
-                    "train_return": record["train_return"],
-                    "alpha": record["alpha"],
-                },
-            )
+                progress.update(
+                    env_steps,
+                    {
+                        "env_steps_per_s": record["env_steps_per_s"],
+                        "updates_per_s": record["updates_per_s"],
+                        "eval_return": record.get("eval_return"),
+                        "train_return": record["train_return"],
+                        "alpha": record["alpha"],
+                    },
+                )
+                if last or stopping or (next_ckpt is not None and env_steps >= next_ckpt):
+                    ckpt.save(env_steps, state, config=cfg.to_dict())
+                    next_ckpt = next_multiple(cfg.checkpoint_every, env_steps)
+                if stopping or out_of_time:
+                    result.interrupted = True
+                    break
+        ckpt.wait()
     finally:
         progress.close()
-        if writer:
-            writer.close()
+        writer.close()
+        ckpt.close()
+    if result.interrupted:
+        say(f"stopped at env step {env_steps}; resume with: python run.py --restore {run_dir}")
     mem = peak_memory_gb()
     if mem is not None:
         say(f"peak device memory {mem:.2f} GiB")
+    if any("eval_return" in r for r in result.records):
+        from fpdrl_mjx.plot import plot_runs
+
+        plot_runs([run_dir], run_dir / "curves.png")
     result.state = state
     return result
 
 
-def _eval_policy(cfg: Config, programs: loop.Programs):
+def _last_wall_time(run_dir: Path, step: int) -> float:
+    """Wall-clock of the resumed run at `step`, so the curve against time continues."""
+    from fpdrl_mjx.logger import read_metrics
+
+    try:
+        recs = [r for r in read_metrics(run_dir) if r.get("env_steps", 0) <= step]
+    except OSError:
+        return 0.0
+    return float(recs[-1].get("wall_time_s") or 0.0) if recs else 0.0
+
+
+def eval_policy(cfg: Config, programs: loop.Programs):
     if cfg.eval_deterministic:
         return lambda params, ns, obs, key: programs.policy_mode(params, ns, obs)
     return programs.policy_sample
@@ -168,6 +241,34 @@ def run_eval(eval_fn: Any, state: Any, key: jax.Array) -> dict[str, float]:
     return evaluate.summarize_returns(np.asarray(returns), np.asarray(lengths))
 
 
-def main_error(msg: str, code: int) -> int:
-    print(f"error: {msg}", file=sys.stderr)
-    return code
+def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
+    """--eval-only: restore the policy of `cfg.restore` and run episodes on fresh envs.
+
+    The restore target is built from the saved config, so a GPU checkpoint restores on a CPU.
+    With the run's own episode count and seed it reproduces the eval logged at that step.
+    """
+    check(cfg)
+    run_dir = Path(cfg.restore)
+    env = make_env(cfg)
+    programs = loop.build(cfg, env)
+    k_init = jax.random.split(jax.random.PRNGKey(cfg.seed))[0]
+    with Checkpointer(run_dir, keep=cfg.keep_checkpoints, create=False) as ckpt:
+        state = ckpt.restore(jax.eval_shape(programs.init, k_init), cfg.checkpoint_step)
+    steps = int(state.env_steps)
+    episodes = cfg.episodes or cfg.eval_episodes
+    eval_fn = evaluate.make_evaluate(env, episodes, eval_policy(cfg, programs))
+    out: dict[str, Any] = {"env": cfg.env, "checkpoint_step": steps}
+    out.update(run_eval(eval_fn, state, eval_key(cfg, steps)))
+    if cfg.video:
+        from fpdrl_mjx.video import render_episode
+
+        params, ns = state.learner.actor, state.obs_norm
+        frames = render_episode(
+            env,
+            lambda obs, key: programs.policy_mode(params, ns, obs),
+            eval_key(cfg, steps),
+            out=Path(cfg.video),
+        )
+        out["video"] = cfg.video
+        out["video_frames"] = frames
+    return out
