@@ -98,6 +98,35 @@ def _empty_like(abstract: Any) -> Any:
     return jax.tree.map(lambda s: jax.device_put(jnp.zeros(s.shape, s.dtype), s.sharding), abstract)
 
 
+def _pack(tree: Any) -> dict[str, Any]:
+    """Flat {'a.b.0': leaf} of the non-empty leaves: Orbax cannot write zero-size arrays, and MJX
+    data has some (e.g. `act` of a model without activations)."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {
+        ".".join(_key_str(k) for k in path): leaf
+        for path, leaf in flat
+        if not _is_empty(leaf)
+    }
+
+
+def _is_empty(leaf: Any) -> bool:
+    return 0 in tuple(leaf.shape)
+
+
+def _unpack(flat: dict[str, Any], abstract: Any) -> Any:
+    """Inverse of `_pack` onto the structure of `abstract`; empty leaves become zeros."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    leaves = []
+    for path, spec in paths:
+        name = ".".join(_key_str(k) for k in path)
+        leaves.append(
+            jax.device_put(jnp.zeros(spec.shape, spec.dtype), spec.sharding)
+            if _is_empty(spec)
+            else flat[name]
+        )
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
 def _to_json(obj: Any, what: str) -> Any:
     """A JSON round-tripped copy (so later mutation cannot change what is written in the
     background), raising CheckpointError now rather than from the async writer."""
@@ -173,7 +202,7 @@ class Checkpointer:
         tree = state if buffer_saved else state.replace(buffer=None)
         self._remove_stale_tmp_dirs()
         args = ocp.args.Composite(
-            state=ocp.args.StandardSave(tree),
+            state=ocp.args.StandardSave(_pack(tree)),
             config=ocp.args.JsonSave(config),
             metadata=ocp.args.JsonSave(meta),
         )
@@ -249,15 +278,17 @@ class Checkpointer:
             saved_tree = self._mgr.item_metadata(step)["state"].tree
         except Exception as e:
             raise self._unreadable(step, e) from None
-        diff = _describe_mismatch(_flat_shapes(saved_tree), _flat_shapes(wanted))
+        packed = _pack(wanted)
+        diff = _describe_mismatch(_flat_shapes(saved_tree), _flat_shapes(packed))
         if diff is not None:
             raise CheckpointError(f"checkpoint at step {step} does not match this config: {diff}")
         try:
-            restored = self._mgr.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(wanted))
+            flat = self._mgr.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(packed))
             )["state"]
         except Exception as e:
             raise self._unreadable(step, e) from None
+        restored = _unpack(flat, wanted)
         if not buffer_saved:
             restored = restored.replace(buffer=_empty_like(target.buffer))
         return restored

@@ -1,0 +1,185 @@
+"""Whole-loop throughput: raw MJX stepping vs our FP-DRL and SAC modes vs Brax's own SAC.
+
+One call measures everything on the same card, each variant in its own subprocess (clean
+memory statistics, no compile cache sharing). Same env, envs count, batch size, updates per env
+step and critic/actor widths for ours-SAC and Brax-SAC. Run on the GPU:
+
+    python bench/throughput.py --env ant --num-envs 2048 --out $OUT/throughput.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+
+def _peak_gb() -> float | None:
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    p = stats.get("peak_bytes_in_use")
+    return None if p is None else p / 2**30
+
+
+def run_ours(a: argparse.Namespace, actor: str, critic: str) -> dict:
+    import dataclasses
+
+    from fpdrl_mjx.config import Config
+    from fpdrl_mjx.train import train
+
+    chunk = a.num_envs * a.iters_per_chunk
+    cfg = dataclasses.replace(
+        Config(),
+        env=a.env, actor=actor, critic=critic, num_envs=a.num_envs, batch_size=a.batch_size,
+        updates_per_step=a.updates, learning_starts=chunk, log_every=chunk,
+        total_steps=chunk * (1 + a.chunks), buffer_size=a.buffer_size,
+        critic_hidden=(256, 256), actor_hidden=(256, 256), eval_every=0, eval_episodes=0,
+        checkpoint_every=0, checkpoint_buffer=False, run_dir=f"/tmp/bench-{actor}-{critic}",
+        episode_length=1000, max_minutes=None,
+    )  # fmt: skip
+    r = train(cfg, quiet=True)
+    learn = r.records[1:]  # the first chunk is random acting only (learning_starts)
+    sps = [x["env_steps_per_s"] for x in learn]
+    ups = [x["updates_per_s"] for x in learn]
+    return {
+        "variant": f"ours {actor}+{critic}", "env_steps_per_s": sorted(sps)[len(sps) // 2],
+        "updates_per_s": sorted(ups)[len(ups) // 2], "compile_s": r.compile_s,
+        "rollout_only_env_steps_per_s": r.records[0]["env_steps_per_s"], "peak_gb": _peak_gb(),
+    }  # fmt: skip
+
+
+def run_brax_sac(a: argparse.Namespace) -> dict:
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+
+    # Brax 0.14.2 calls jax.device_put_replicated, which current JAX removed: put it back here,
+    # broadcasting each leaf to a leading device axis.
+    if not hasattr(jax, "device_put_replicated"):
+
+        def device_put_replicated(x, devices):
+            n = len(devices)
+            mesh = jax.sharding.Mesh(devices, ("d",))
+            spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
+            return jax.tree.map(
+                lambda v: jax.device_put(jnp.broadcast_to(v, (n, *jnp.shape(v))), spec), x
+            )
+
+        jax.device_put_replicated = device_put_replicated
+    from brax import envs as benvs
+    from brax.training.agents.sac import networks as sac_networks
+    from brax.training.agents.sac import train as sac
+
+    env = benvs.get_environment(a.env, backend="mjx")
+    chunk = a.num_envs * a.iters_per_chunk
+    sps: list[float] = []
+    times: list[float] = []
+    t0 = time.perf_counter()
+
+    def progress(step: int, metrics: dict) -> None:
+        times.append(time.perf_counter() - t0)
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+
+    sac.train(
+        environment=env, num_timesteps=chunk * (1 + a.chunks), episode_length=1000,
+        num_envs=a.num_envs, num_eval_envs=16, batch_size=a.batch_size, num_evals=1 + a.chunks,
+        normalize_observations=True, min_replay_size=chunk, max_replay_size=a.buffer_size,
+        grad_updates_per_step=a.updates, discounting=0.99, learning_rate=3e-4, seed=0,
+        network_factory=functools.partial(
+            sac_networks.make_sac_networks, hidden_layer_sizes=(256, 256)
+        ),
+        progress_fn=progress,
+    )  # fmt: skip
+    clean = sps[1:] if len(sps) > 1 else sps  # the first epoch's time includes its compile
+    med = sorted(clean)[len(clean) // 2]
+    return {
+        "variant": "brax sac", "env_steps_per_s": med,
+        "updates_per_s": med / a.num_envs * a.updates,
+        "compile_s": None, "peak_gb": _peak_gb(), "all_sps": sps, "progress_times_s": times,
+    }  # fmt: skip
+
+
+def run_raw(a: argparse.Namespace) -> dict:
+    sys.path.insert(0, os.path.dirname(__file__))
+    from env_step import child
+
+    r = child(a.env, a.num_envs, "ours", 100)
+    return {
+        "variant": "raw env step (ours)", "env_steps_per_s": r["env_steps_per_s"],
+        "updates_per_s": 0.0, "compile_s": r["compile_plus_first_s"], "peak_gb": _peak_gb(),
+    }  # fmt: skip
+
+
+VARIANTS = {
+    "raw": run_raw,
+    "fpdrl": lambda a: run_ours(a, "flow", "quantile"),
+    "sac": lambda a: run_ours(a, "gaussian", "mean"),
+    "brax_sac": run_brax_sac,
+}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--env", default="ant")
+    p.add_argument("--num-envs", type=int, default=2048)
+    p.add_argument("--batch-size", type=int, default=8192)
+    p.add_argument("--updates", type=int, default=8, help="gradient updates per env step")
+    p.add_argument("--buffer-size", type=int, default=2**22)
+    p.add_argument("--iters-per-chunk", type=int, default=64)
+    p.add_argument("--chunks", type=int, default=3)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--out", default="throughput.json")
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.child:
+        print("RESULT " + json.dumps(VARIANTS[a.child](a)))
+        return
+    rows = []
+    for v in a.variants:
+        argv = [sys.executable, __file__, "--child", v] + [
+            x for x in sys.argv[1:] if x not in a.variants and x != "--variants"
+        ]
+        t = time.perf_counter()
+        r = subprocess.run(argv, capture_output=True, text=True)
+        lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+        if r.returncode or not lines:
+            row = {"variant": v, "error": r.stderr[-600:]}
+        else:
+            row = json.loads(lines[-1][7:])
+        row["wall_s"] = time.perf_counter() - t
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+        with open(a.out, "w") as f:
+            json.dump({"args": vars(a), "rows": rows}, f, indent=1)
+    brax = next((r for r in rows if r["variant"] == "brax sac" and "error" not in r), None)
+    raw = next((r for r in rows if r["variant"].startswith("raw") and "error" not in r), None)
+    print(f"\n{a.env}, {a.num_envs} envs, batch {a.batch_size}, {a.updates} updates/env step")
+    print(
+        f"{'variant':24} {'env-steps/s':>12} {'upd/s':>8} {'compile':>8} {'peak GiB':>8} {'vs brax':>8}"
+    )
+    for r in rows:
+        if "error" in r:
+            print(f"{r['variant']:24} ERROR {r['error'][-200:]!r}")
+            continue
+        ratio = r["env_steps_per_s"] / brax["env_steps_per_s"] if brax else float("nan")
+        comp = "-" if r.get("compile_s") is None else f"{r['compile_s']:.1f}"
+        peak = "-" if r.get("peak_gb") is None else f"{r['peak_gb']:.2f}"
+        print(
+            f"{r['variant']:24} {r['env_steps_per_s']:>12,.0f} {r['updates_per_s']:>8,.0f} "
+            f"{comp:>8} {peak:>8} {ratio:>8.2f}"
+        )
+        if raw and "rollout_only_env_steps_per_s" in r:
+            print(
+                f"{'  rollout part':24} {r['rollout_only_env_steps_per_s']:>12,.0f} "
+                f"(raw/rollout = {raw['env_steps_per_s'] / r['rollout_only_env_steps_per_s']:.2f})"
+            )
+
+
+if __name__ == "__main__":
+    main()
