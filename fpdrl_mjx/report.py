@@ -1,0 +1,231 @@
+"""The paper's evaluation metric over run dirs, printed as a Markdown table like its Table 1.
+
+Usage: ``python -m fpdrl_mjx.report RUN_DIR [RUN_DIR ...] [--decimals N]``
+
+The metric (fp-drl.tex, Evaluation Protocol, after DACER and DSAC-T): for each seed, the highest
+``eval_return`` among the evaluations within the last 10% of training steps; the table gives
+the mean and standard deviation of that number across seeds.
+
+"The last 10%" is measured against the **largest env_steps logged** by that seed (any record,
+eval or not), not against ``total_steps`` of config.json: an eval counts when its
+``env_steps >= 0.9 * max(env_steps logged)``. A run that stopped early (``--max-minutes``, a
+crash) is therefore scored on the end of what it trained, with a warning naming how far it got.
+
+Each RUN_DIR holds ``config.json`` (env, actor, critic, seed, total_steps) and
+``metrics.jsonl``. Runs are grouped by env (rows) and algorithm (columns): flow+quantile is
+"FP-DRL", gaussian+mean is "SAC", any other pair is written "ACTOR+CRITIC". A metrics.jsonl
+whose records carry a "seed" key (several seeds trained in one process) counts as one run per
+seed. The std is the sample standard deviation (ddof=1); a cell of one seed shows the mean only.
+
+Exit status: 0 with a table; 2 on bad input (a missing run dir, config.json or metrics.jsonl,
+invalid JSON), with one line on stderr; 1 when no run had an eval in its last 10%. Runs without
+such an eval are skipped with a one-line warning on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from fpdrl_mjx.logger import METRICS_JSONL, read_metrics
+
+CONFIG_JSON = "config.json"
+LAST_FRACTION = 0.1  # the window: evals at env_steps >= (1 - LAST_FRACTION) * max env_steps
+ALGORITHMS = {("flow", "quantile"): "FP-DRL", ("gaussian", "mean"): "SAC"}
+ORDER = ("FP-DRL", "SAC")  # these columns first, then the others alphabetically
+
+# env -> algorithm -> the per-seed metric values, in the order the runs were given
+Results = dict[str, dict[str, list[float]]]
+
+
+class ReportError(Exception):
+    """Bad input (reported as one line, exit status 2)."""
+
+
+class NoEvalError(ValueError):
+    """A run has no finite eval_return within its last 10% of env steps."""
+
+
+def algorithm_name(actor: str, critic: str) -> str:
+    """'FP-DRL' for flow+quantile, 'SAC' for gaussian+mean, else 'ACTOR+CRITIC'."""
+    return ALGORITHMS.get((actor, critic), f"{actor}+{critic}")
+
+
+def _finite(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return float(value) if math.isfinite(value) else None
+
+
+def paper_metric(records: Iterable[Mapping[str, Any]]) -> float:
+    """The highest eval_return among records with env_steps >= 0.9 * the largest env_steps.
+
+    The largest env_steps is taken over every record (with or without an eval). Records without
+    a finite eval_return (training-only records, NaN stored as null) never count. Raises
+    NoEvalError if no eval falls in the window (or nothing logged env_steps).
+    """
+    records = list(records)
+    steps = [s for s in (_finite(r.get("env_steps")) for r in records) if s is not None]
+    if not steps:
+        raise NoEvalError("no record has env_steps")
+    last = max(steps)
+    start = (1.0 - LAST_FRACTION) * last
+    window = []
+    for r in records:
+        s, ret = _finite(r.get("env_steps")), _finite(r.get("eval_return"))
+        if s is not None and ret is not None and s >= start:
+            window.append(ret)
+    if not window:
+        raise NoEvalError(
+            f"no eval_return within the last 10% of training (env_steps >= {start:g} "
+            f"of {last:g} logged)"
+        )
+    return max(window)
+
+
+def _warn(msg: str) -> None:
+    print(f"warning: {msg}", file=sys.stderr)
+
+
+def _read_run(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    if not run_dir.is_dir():
+        raise ReportError(f"{run_dir}: no such run dir")
+    config_path = run_dir / CONFIG_JSON
+    if not config_path.is_file():
+        raise ReportError(f"{run_dir}: no {CONFIG_JSON}")
+    try:
+        config = json.loads(config_path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise ReportError(f"{config_path}: not valid JSON ({e})") from None
+    if not isinstance(config, dict):
+        raise ReportError(f"{config_path}: expected a JSON object")
+    missing = [k for k in ("env", "actor", "critic") if k not in config]
+    if missing:
+        raise ReportError(f"{config_path}: missing {', '.join(missing)}")
+    metrics_path = run_dir / METRICS_JSONL
+    if not metrics_path.is_file():
+        raise ReportError(f"{run_dir}: no {METRICS_JSONL}")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        records = read_metrics(metrics_path)
+    for w in caught:  # e.g. a torn last line after a kill: one line, not a traceback-style warning
+        _warn(str(w.message))
+    return config, records
+
+
+def collect(run_dirs: Sequence[Path | str]) -> Results:
+    """The paper metric of every seed of every run, grouped env -> algorithm -> [values].
+
+    Raises ReportError on bad input; seeds without an eval in their last 10% are skipped with a
+    warning on stderr. Envs and algorithms appear in the order first met.
+    """
+    results: Results = {}
+    for run_dir in map(Path, run_dirs):
+        config, records = _read_run(run_dir)
+        env, algo = str(config["env"]), algorithm_name(config["actor"], config["critic"])
+        by_seed: dict[Any, list[dict[str, Any]]] = {}
+        for rec in records:
+            by_seed.setdefault(rec.get("seed", config.get("seed")), []).append(rec)
+        if not by_seed:
+            _warn(f"{run_dir}: empty {METRICS_JSONL}; skipped")
+            continue
+        multi = any("seed" in rec for rec in records)
+        total = _finite(config.get("total_steps"))
+        for seed, recs in by_seed.items():
+            name = f"{run_dir}[seed={seed}]" if multi else str(run_dir)
+            try:
+                value = paper_metric(recs)
+            except NoEvalError as e:
+                _warn(f"{name}: {e}; skipped")
+                continue
+            logged = max(s for s in (_finite(r.get("env_steps")) for r in recs) if s is not None)
+            if total is not None and logged < (1.0 - LAST_FRACTION) * total:
+                _warn(
+                    f"{name}: logged only {logged:g} of total_steps {total:g}; scored on the "
+                    "last 10% of the steps it logged"
+                )
+            results.setdefault(env, {}).setdefault(algo, []).append(value)
+    return results
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
+    """Mean and sample std (ddof=1) of the values; std is None for a single value."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, None
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+
+
+def _columns(results: Results) -> list[str]:
+    seen: dict[str, None] = {}
+    for algos in results.values():
+        for algo in algos:
+            seen.setdefault(algo, None)
+    first = [a for a in ORDER if a in seen]
+    return first + sorted(a for a in seen if a not in ORDER)
+
+
+def markdown_table(results: Results, decimals: int = 1) -> str:
+    """Rows = env (sorted), columns = FP-DRL, SAC, then other algorithms (sorted).
+
+    A cell is "mean ± std (n=K)" over the K seeds ("mean (n=1)" for one seed, "—" for none);
+    the highest mean of each row is bold, as in the paper. Ends with a footnote line.
+    """
+    cols = _columns(results)
+    lines = [
+        "| Task | " + " | ".join(cols) + " |",
+        "| --- |" + " --- |" * len(cols),
+    ]
+    for env in sorted(results):
+        stats = {a: mean_std(v) for a, v in results[env].items() if v}
+        best = max((m for m, _ in stats.values()), default=None)
+        cells = []
+        for algo in cols:
+            if algo not in stats:
+                cells.append("—")
+                continue
+            mean, std = stats[algo]
+            text = f"{mean:.{decimals}f}" + ("" if std is None else f" ± {std:.{decimals}f}")
+            if mean == best:
+                text = f"**{text}**"
+            cells.append(f"{text} (n={len(results[env][algo])})")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        "Per seed: the highest eval_return within the last 10% of its logged env steps; "
+        "cells: mean ± sample std across n seeds; best mean per task in bold."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point; returns the process exit status."""
+    parser = argparse.ArgumentParser(
+        prog="python -m fpdrl_mjx.report",
+        description="Print the paper's metric (best eval return in the last 10%% of training, "
+        "mean ± std over seeds) for run dirs, as a Markdown table.",
+    )
+    parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
+    parser.add_argument("--decimals", type=int, default=1, help="digits after the point")
+    args = parser.parse_args(argv)
+    try:
+        results = collect(args.run_dirs)
+    except (ReportError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not results:
+        print("error: no run has an eval within its last 10% of training", file=sys.stderr)
+        return 1
+    sys.stdout.write(markdown_table(results, decimals=max(args.decimals, 0)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

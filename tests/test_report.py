@@ -1,0 +1,199 @@
+"""fpdrl_mjx.report: the paper's best-eval-in-the-last-10% metric and its Markdown table."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fpdrl_mjx import report
+
+EARLY_HIGH = 1e4  # an eval far above the rest at 10% of training: must never count
+
+
+def write_run(
+    root: Path,
+    name: str,
+    *,
+    env: str,
+    actor: str,
+    critic: str,
+    seed: int,
+    records: list[dict[str, Any]],
+    total_steps: int = 1000,
+) -> Path:
+    run = root / name
+    run.mkdir()
+    config = dict(env=env, actor=actor, critic=critic, seed=seed, total_steps=total_steps)
+    (run / "config.json").write_text(json.dumps(config))
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    return run
+
+
+def curve(at_900: float, at_1000: float) -> list[dict[str, Any]]:
+    """Evals every 100 steps up to 1000, a high early eval, training-only records in between."""
+    recs: list[dict[str, Any]] = []
+    for step in range(100, 1001, 50):
+        rec: dict[str, Any] = {"env_steps": step, "train_return": 0.0}
+        if step % 100 == 0:
+            rec["eval_return"] = {100: EARLY_HIGH, 900: at_900, 1000: at_1000}.get(step, 1.0)
+        recs.append(rec)
+    return recs
+
+
+# (env, actor, critic) -> per seed (eval at 900, eval at 1000); the metric is their max.
+TABLE = {
+    ("ant", "flow", "quantile"): [(10, 12), (14, 11), (13, 16)],  # 12, 14, 16 -> 14 ± 2
+    ("ant", "gaussian", "mean"): [(8, 9), (11, 7)],  # 9, 11 -> 10 ± 1.414
+    ("hopper", "flow", "quantile"): [(3, 2), (5, 4), (1, 7)],  # 3, 5, 7 -> 5 ± 2
+    ("hopper", "gaussian", "mean"): [(6, 6), (10, 9)],  # 6, 10 -> 8 ± 2.828
+}
+
+EXPECTED_TABLE = """\
+| Task | FP-DRL | SAC |
+| --- | --- | --- |
+| ant | **14.0 ± 2.0** (n=3) | 10.0 ± 1.4 (n=2) |
+| hopper | 5.0 ± 2.0 (n=3) | **8.0 ± 2.8** (n=2) |
+"""
+
+
+@pytest.fixture
+def runs(tmp_path: Path) -> list[Path]:
+    dirs = []
+    for (env, actor, critic), seeds in TABLE.items():
+        for seed, (a, b) in enumerate(seeds):
+            dirs.append(
+                write_run(
+                    tmp_path,
+                    f"{env}-{actor}-{critic}-{seed}",
+                    env=env,
+                    actor=actor,
+                    critic=critic,
+                    seed=seed,
+                    records=curve(a, b),
+                )
+            )
+    return dirs
+
+
+def test_paper_metric_ignores_an_early_high_eval() -> None:
+    assert report.paper_metric(curve(3.0, 2.0)) == 3.0  # EARLY_HIGH at step 100 does not count
+
+
+def test_paper_metric_window_is_relative_to_the_largest_logged_step() -> None:
+    recs = [
+        {"env_steps": 850, "eval_return": 99.0},  # below 0.9 * 1000
+        {"env_steps": 900, "eval_return": 5.0},  # exactly at the boundary: counts
+        {"env_steps": 950, "eval_return": None},  # NaN stored as null: never counts
+        {"env_steps": 1000},  # no eval, but it sets the largest step
+    ]
+    assert report.paper_metric(recs) == 5.0
+    with pytest.raises(report.NoEvalError):
+        report.paper_metric(recs[:1] + recs[2:])
+
+
+def test_algorithm_names() -> None:
+    assert report.algorithm_name("flow", "quantile") == "FP-DRL"
+    assert report.algorithm_name("gaussian", "mean") == "SAC"
+    assert report.algorithm_name("flow", "mean") == "flow+mean"
+    assert report.algorithm_name("gaussian", "quantile") == "gaussian+quantile"
+
+
+def test_collect_groups_by_env_and_algorithm(runs: list[Path]) -> None:
+    results = report.collect(runs)
+    assert results == {
+        "ant": {"FP-DRL": [12.0, 14.0, 16.0], "SAC": [9.0, 11.0]},
+        "hopper": {"FP-DRL": [3.0, 5.0, 7.0], "SAC": [6.0, 10.0]},
+    }
+    mean, std = report.mean_std(results["hopper"]["SAC"])
+    assert mean == 8.0 and std == pytest.approx(math.sqrt(8.0))
+
+
+def test_markdown_table_exact(runs: list[Path]) -> None:
+    table = report.markdown_table(report.collect(runs))
+    head, footnote = table.split("\n\n")
+    assert head + "\n" == EXPECTED_TABLE
+    assert "last 10%" in footnote and "sample std" in footnote
+
+
+def test_markdown_table_single_seed_and_missing_cell() -> None:
+    table = report.markdown_table({"point": {"flow+mean": [1.5]}, "ant": {"SAC": [2.0, 4.0]}})
+    assert table.splitlines()[:4] == [
+        "| Task | SAC | flow+mean |",
+        "| --- | --- | --- |",
+        "| ant | **3.0 ± 1.4** (n=2) | — |",
+        "| point | — | **1.5** (n=1) |",
+    ]
+
+
+def test_cli_prints_the_table(runs: list[Path], capsys: pytest.CaptureFixture[str]) -> None:
+    assert report.main([str(d) for d in runs]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith(EXPECTED_TABLE) and err == ""
+
+
+def test_multi_seed_metrics_file(tmp_path: Path) -> None:
+    recs = [{**r, "seed": s} for s, (a, b) in enumerate([(1, 2), (4, 3)]) for r in curve(a, b)]
+    run = write_run(tmp_path, "multi", env="ant", actor="flow", critic="mean", seed=0, records=recs)
+    assert report.collect([run]) == {"ant": {"flow+mean": [2.0, 4.0]}}
+
+
+def test_run_without_a_late_eval_is_skipped_with_a_warning(
+    runs: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    early = [r for r in curve(1, 1) if r["env_steps"] <= 800] + [{"env_steps": 1000}]
+    bad = write_run(
+        tmp_path, "no-late-eval", env="ant", actor="flow", critic="quantile", seed=7, records=early
+    )
+    assert report.main([str(d) for d in runs] + [str(bad)]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith(EXPECTED_TABLE)  # the skipped run changes nothing
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: ") and "no-late-eval" in lines[0]
+    assert report.main([str(bad)]) == 1  # nothing left to tabulate
+
+
+def test_unfinished_run_warns_but_counts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = write_run(
+        tmp_path,
+        "short",
+        env="ant",
+        actor="flow",
+        critic="quantile",
+        seed=0,
+        records=curve(1, 2),
+        total_steps=5000,
+    )
+    assert report.collect([run]) == {"ant": {"FP-DRL": [2.0]}}
+    assert "total_steps" in capsys.readouterr().err
+
+
+def test_missing_dir_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert report.main([str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and "nope" in err
+
+
+def test_missing_metrics_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "config.json").write_text('{"env": "ant", "actor": "flow", "critic": "mean"}')
+    assert report.main([str(tmp_path / "r")]) == 2
+    assert "metrics.jsonl" in capsys.readouterr().err
+
+
+def test_module_entry_point(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "fpdrl_mjx.report", str(tmp_path / "missing")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
