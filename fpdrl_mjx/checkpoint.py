@@ -102,11 +102,7 @@ def _pack(tree: Any) -> dict[str, Any]:
     """Flat {'a.b.0': leaf} of the non-empty leaves: Orbax cannot write zero-size arrays, and MJX
     data has some (e.g. `act` of a model without activations)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {
-        ".".join(_key_str(k) for k in path): leaf
-        for path, leaf in flat
-        if not _is_empty(leaf)
-    }
+    return {".".join(_key_str(k) for k in path): leaf for path, leaf in flat if not _is_empty(leaf)}
 
 
 def _is_empty(leaf: Any) -> bool:

@@ -110,7 +110,7 @@ class Config:
     eval_every: int = 2_097_152
     """Env steps between evaluations (0: only at the end)."""
     eval_episodes: int = 10
-    """Episodes per evaluation, run in parallel on fresh envs."""
+    """Episodes per evaluation, run in parallel on fresh envs (0: never evaluate)."""
     eval_deterministic: bool = True
     """Evaluate the policy's mode (flow from a0 = 0, Gaussian mean) instead of samples."""
     run_dir: str | None = None
@@ -257,7 +257,7 @@ def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> N
     need(all(h >= 1 for h in cfg.actor_hidden) and cfg.actor_hidden, "actor_hidden", "sizes >= 1")
     need(cfg.log_every > 0, "log_every", "an integer > 0")
     need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")
-    need(cfg.eval_episodes >= 1, "eval_episodes", "an integer >= 1")
+    need(cfg.eval_episodes >= 0, "eval_episodes", "an integer >= 0")
     need(cfg.max_minutes is None or cfg.max_minutes > 0, "max_minutes", "a number > 0")
     need(cfg.checkpoint_every >= 0, "checkpoint_every", "an integer >= 0")
     need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "an integer >= 1")

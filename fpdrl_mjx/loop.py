@@ -251,7 +251,9 @@ def build(cfg: Config, env: Any) -> Programs:
         )
         buf = replay.insert(state.buffer, tr)
         ns = normalizer.update(state.obs_norm, obs) if cfg.normalize_obs else state.obs_norm
-        learn = state.iteration + 1 >= start_iters
+        # Past learning_starts, and the buffer holds that many steps again: a run resumed from a
+        # checkpoint without its buffer (--no-checkpoint-buffer) refills it before learning on.
+        learn = (state.iteration + 1 >= start_iters) & (buf.size >= min(start_iters, buf.capacity))
         learner, um = jax.lax.cond(learn, updates, no_updates, state.learner, buf, ns, k_upd)
 
         done = (env_state.terminated | env_state.truncated).astype(jnp.float32)

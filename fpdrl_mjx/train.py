@@ -103,7 +103,8 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     """
     check(cfg)
     resuming = cfg.restore is not None
-    run_dir = Path(cfg.restore if resuming else (cfg.run_dir or default_run_dir(cfg)))
+    # Absolute: Orbax refuses relative checkpoint paths (the default runs/... is relative).
+    run_dir = Path(cfg.restore if resuming else (cfg.run_dir or default_run_dir(cfg))).absolute()
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(
@@ -126,12 +127,18 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints, save_buffer=cfg.checkpoint_buffer)
     t0 = time.perf_counter()
     if resuming:
-        state = ckpt.restore(jax.eval_shape(programs.init, k_init), cfg.checkpoint_step)
+        try:
+            state = ckpt.restore(jax.eval_shape(programs.init, k_init), cfg.checkpoint_step)
+        except BaseException:
+            ckpt.close()  # else Orbax's threads outlive the failed resume
+            raise
     else:
-        state = programs.init(k_init)
+        # Committed to the device like a restored state, so that a fresh run and its resume
+        # compile the very same train_chunk (and eval) programs.
+        state = programs.init(jax.device_put(k_init, jax.devices()[0]))
     chunk_fn = programs.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
-    eval_fn = evaluate.make_evaluate(env, cfg.eval_episodes, eval_policy(cfg, programs))
+    eval_fn = evaluate.make_evaluate(env, max(cfg.eval_episodes, 1), eval_policy(cfg, programs))
 
     start = int(state.env_steps)
     result = Result(state=None, run_dir=run_dir, compile_s=compile_s)
@@ -178,7 +185,8 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
                 )
                 last = env_steps >= total or out_of_time
                 stopping = stop.signal is not None or chunks_done == stop_after_chunks
-                if last or (next_eval is not None and env_steps >= next_eval):
+                due = last or (next_eval is not None and env_steps >= next_eval)
+                if due and cfg.eval_episodes > 0:
                     ev = run_eval(eval_fn, state, eval_key(cfg, env_steps))
                     record.update(ev)
                     result.last_eval = ev
@@ -248,14 +256,14 @@ def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
     With the run's own episode count and seed it reproduces the eval logged at that step.
     """
     check(cfg)
-    run_dir = Path(cfg.restore)
+    run_dir = Path(cfg.restore).absolute()  # Orbax needs absolute paths
     env = make_env(cfg)
     programs = loop.build(cfg, env)
     k_init = jax.random.split(jax.random.PRNGKey(cfg.seed))[0]
     with Checkpointer(run_dir, keep=cfg.keep_checkpoints, create=False) as ckpt:
         state = ckpt.restore(jax.eval_shape(programs.init, k_init), cfg.checkpoint_step)
     steps = int(state.env_steps)
-    episodes = cfg.episodes or cfg.eval_episodes
+    episodes = cfg.episodes or cfg.eval_episodes or 10
     eval_fn = evaluate.make_evaluate(env, episodes, eval_policy(cfg, programs))
     out: dict[str, Any] = {"env": cfg.env, "checkpoint_step": steps}
     out.update(run_eval(eval_fn, state, eval_key(cfg, steps)))

@@ -1,0 +1,198 @@
+"""The command line: bad input is refused before anything compiles or is written, with exit status
+2 and one line on stderr naming the flag; --help; the resume rules of --restore."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import pytest
+from test_loop import tiny
+
+import envs
+from fpdrl_mjx import __version__, cli, loop
+from fpdrl_mjx.checkpoint import Checkpointer
+from fpdrl_mjx.config import Config, ConfigError, validate
+from fpdrl_mjx.presets import PRESETS
+
+
+def error_line(capsys) -> str:
+    """The one line on stderr, which starts with 'error:'; nothing else, no traceback."""
+    cap = capsys.readouterr()
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), cap.err
+    assert "Traceback" not in cap.out
+    return lines[0]
+
+
+def snapshot(d: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+# ------------------------------------------------------------------------------------- flags
+
+FLAG_ERRORS = {
+    "unknown-env": (["--env", "nope"], "--env"),
+    "num-envs-0": (["--num-envs", "0"], "--num-envs"),
+    "num-envs-negative": (["--num-envs", "-1"], "--num-envs"),
+    "batch-size-0": (["--batch-size", "0"], "--batch-size"),
+    "batch-over-buffer": (["--buffer-size", "1024", "--batch-size", "2048"], "--batch-size"),
+    "learning-starts-over-total": (
+        ["--total-steps", "1000", "--learning-starts", "2000"],
+        "--learning-starts",
+    ),
+    "flow-steps-0": (["--flow-steps", "0"], "--flow-steps"),
+    "num-quantiles-0": (["--num-quantiles", "0"], "--num-quantiles"),
+    "heads-not-dividing-d-model": (["--d-model", "16", "--num-heads", "3"], "--num-heads"),
+    "restore-missing": (["--restore", "missing"], "--restore"),
+    "eval-only-without-restore": (["--eval-only"], "--eval-only"),
+}
+
+
+@pytest.mark.parametrize("argv,name", FLAG_ERRORS.values(), ids=FLAG_ERRORS.keys())
+def test_bad_flag_is_refused_and_nothing_is_written(argv, name, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # where the default run dir (runs/...) would appear
+    argv = argv if argv[0] == "--env" else ["--env", "point", *argv]
+    assert cli.main(argv) == cli.EXIT_BAD_INPUT == 2
+    line = error_line(capsys)
+    assert line.startswith(f"error: {name}:"), line
+    if name == "--env":
+        assert all(n in line for n in envs.names()), line  # lists the valid names
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "argv,name",
+    [(["--actor", "foo"], "--actor"), (["--critic", "foo"], "--critic")],
+    ids=["actor", "critic"],
+)
+def test_unknown_choice_is_tyros_parse_error(argv, name, tmp_path, monkeypatch, capsys):
+    """tyro's own errors (a short box naming the flag and the choices) exit with status 2."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--env", "point", *argv])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert name in err and "'foo'" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) <= 8, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_run_dir(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "file").write_text("")
+    assert cli.main(["--env", "point", "--run-dir", "file/run"]) == 2
+    line = error_line(capsys)
+    assert line.startswith("error: --run-dir: cannot write to") and "file/run" in line, line
+    assert [p.name for p in tmp_path.iterdir()] == ["file"]
+
+
+def test_num_envs_must_split_over_the_devices():
+    names = envs.names()
+    validate(tiny(num_envs=6), names)  # one device
+    with pytest.raises(ConfigError, match=r"^--num-envs: got 6, .*device count \(4\)"):
+        validate(tiny(num_envs=6), names, num_devices=4)
+    validate(tiny(num_envs=8), names, num_devices=4)
+
+
+def test_help_lists_presets_and_documents_the_flags(capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "--preset" in out
+    for name in PRESETS:
+        assert f"{name}: num_envs=" in out, name
+    assert "--flow-steps" in out and "Euler steps K of the flow policy" in out
+    assert "--restore" in out and "--eval-only" in out
+
+
+# ------------------------------------------------------------------------------------- --restore
+
+
+@pytest.fixture(scope="module")
+def saved_run(tmp_path_factory):
+    """A run dir as train() leaves one: config.json and a checkpoint (of the initial state)."""
+    d = tmp_path_factory.mktemp("saved") / "run"
+    cfg = tiny(run_dir=str(d))
+    env = envs.make(cfg.env, episode_length=cfg.episode_length)
+    state = loop.build(cfg, env).init(jax.random.PRNGKey(0))
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({**cfg.to_dict(), "version": __version__}))
+    with Checkpointer(d) as ckpt:
+        ckpt.save(0, state, config=cfg.to_dict())
+    return cfg, d
+
+
+@pytest.fixture
+def run_copy(saved_run, tmp_path) -> Path:
+    return Path(shutil.copytree(saved_run[1], tmp_path / "run"))
+
+
+def test_restore_of_a_dir_without_checkpoints(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert cli.main(["--restore", str(tmp_path / "empty")]) == 2
+    line = error_line(capsys)
+    assert line.startswith("error: --restore: no checkpoint in"), line
+    (tmp_path / "empty" / "checkpoints").mkdir()
+    assert cli.main(["--restore", str(tmp_path / "empty")]) == 2
+    assert error_line(capsys).startswith("error: --restore: no checkpoint in")
+    assert [p.name for p in (tmp_path / "empty").iterdir()] == ["checkpoints"]
+
+
+RESTORE_ERRORS = {
+    "shape-flag": (["--num-envs", "8"], "--num-envs", "cannot change on --restore"),
+    "network-flag": (["--d-model", "32"], "--d-model", "cannot change on --restore"),
+    "video-without-eval-only": (["--video", "out.mp4"], "--video", "--eval-only"),
+    "video-not-mp4": (["--eval-only", "--video", "out.avi"], "--video", ".mp4"),
+}
+
+
+@pytest.mark.parametrize("argv,name,text", RESTORE_ERRORS.values(), ids=RESTORE_ERRORS.keys())
+def test_bad_flag_on_restore_is_refused_and_nothing_is_written(
+    argv, name, text, run_copy, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.chdir(tmp_path)
+    before = snapshot(run_copy)
+    assert cli.main(["--restore", str(run_copy), *argv]) == 2
+    line = error_line(capsys)
+    assert line.startswith(f"error: {name}:") and text in line, line
+    assert snapshot(run_copy) == before
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]
+
+
+def test_restore_may_change_total_steps(saved_run):
+    saved, d = saved_run
+    cfg = cli.parse(["--restore", str(d), "--total-steps", "4096"])
+    assert cfg.total_steps == 4096 and cfg.restore == str(d)
+    assert dataclasses.replace(cfg, total_steps=saved.total_steps, restore=None) == saved
+
+
+def test_restore_refuses_a_checkpoint_of_another_config(run_copy, capsys):
+    """config.json says 8 envs, the checkpoint holds 4: the shape check names the difference."""
+    saved = json.loads((run_copy / "config.json").read_text())
+    (run_copy / "config.json").write_text(json.dumps({**saved, "num_envs": 8}))
+    assert cli.main(["--restore", str(run_copy)]) == 2
+    line = error_line(capsys)
+    assert "checkpoint at step 0 does not match this config" in line, line
+    assert "has shape (4, 512" in line and "needs (8, 256" in line, line
+
+
+def test_restore_of_a_corrupted_checkpoint(run_copy, capsys):
+    """A torn tree metadata file; the check runs before any array is read."""
+    meta = run_copy / "checkpoints" / "0" / "state" / "_METADATA"
+    meta.write_text(meta.read_text()[:100])
+    for argv in (["--restore", str(run_copy)], ["--restore", str(run_copy), "--eval-only"]):
+        assert cli.main(argv) == 2
+        line = error_line(capsys)
+        assert "checkpoint at step 0" in line and "is unreadable (corrupted?)" in line, line
+
+
+def test_config_round_trips_through_json():
+    cfg = tiny(critic_hidden=(16, 8), target_entropy=-1.5)
+    assert Config.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    with pytest.raises(ConfigError, match="unknown fields"):
+        Config.from_dict({**cfg.to_dict(), "no_such_flag": 1})

@@ -1,0 +1,380 @@
+"""The trainer end to end: learning, bit-exact resume, kill -9 and SIGTERM safety, eval from a
+checkpoint, the divergence guard, NaN physics and the run dir's outputs.
+
+Everything but the learning test runs on the `point` toy env with TINY networks (test_loop.py).
+Each train() builds fresh programs, and the subprocesses start from nothing, but all of them
+compile the same few XLA programs: a persistent compilation cache (module fixture `jax_cache`)
+compiles each once, which keeps this module within its time budget on 2 CPU cores.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_loop import TINY, tiny
+
+import envs
+from fpdrl_mjx import __version__, cli, loop, train
+from fpdrl_mjx.checkpoint import TMP_SUFFIX, Checkpointer
+from fpdrl_mjx.config import RUN_CONTROL, Config, flag
+from fpdrl_mjx.logger import read_metrics
+from fpdrl_mjx.presets import preset_for
+
+REPO = Path(__file__).resolve().parents[1]
+CHUNK = TINY["log_every"]  # env steps of one chunk: 4 envs x 16 iterations
+assert CHUNK == TINY["num_envs"] * 16
+
+
+def pcfg(run_dir: Path | str, **kw) -> Config:
+    """The point config of these tests: 6 chunks, evals after chunks 3 and 6, checkpoints at the
+    same steps. Only fields outside the compiled programs vary between tests."""
+    base = dict(total_steps=6 * CHUNK, eval_every=3 * CHUNK, checkpoint_every=3 * CHUNK)
+    return tiny(run_dir=str(run_dir), **{**base, **kw})
+
+
+def flags(cfg: Config) -> list[str]:
+    """argv that gives exactly `cfg` (every training field spelled out, over any preset)."""
+    argv: list[str] = []
+    for f in dataclasses.fields(Config):
+        v = getattr(cfg, f.name)
+        if f.name in RUN_CONTROL or v is None:
+            continue
+        if isinstance(v, bool):
+            argv.append(flag(f.name) if v else "--no-" + flag(f.name)[2:])
+        elif isinstance(v, tuple):
+            argv += [flag(f.name), *map(str, v)]
+        else:
+            argv += [flag(f.name), str(v)]
+    return argv
+
+
+def steps_on_disk(run_dir: Path | str) -> list[int]:
+    """Complete checkpoints (Orbax renames `<step>.orbax-checkpoint-tmp` to `<step>` when done)."""
+    return sorted(
+        int(p.name) for p in (Path(run_dir) / "checkpoints").iterdir() if p.name.isdigit()
+    )
+
+
+def without_timing(records: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in train.TIMING_KEYS} for r in records]
+
+
+def assert_trees_equal(a, b) -> None:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert jax.tree.structure(a) == jax.tree.structure(b) and len(la) == len(lb)
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def jax_cache(tmp_path_factory):
+    """A persistent compilation cache for this module (and its subprocesses); undone after."""
+    from jax.experimental.compilation_cache import compilation_cache as cc
+
+    path = tmp_path_factory.mktemp("jax-cache")
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    old = {n: getattr(jax.config, n) for n in names}
+    cc.reset_cache()
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    yield path
+    for n, v in old.items():
+        jax.config.update(n, v)
+    cc.reset_cache()
+
+
+def subprocess_env(jax_cache: Path) -> dict[str, str]:
+    return {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "JAX_COMPILATION_CACHE_DIR": str(jax_cache),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    }
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory, jax_cache):
+    """One finished point run straight through (6 chunks), shared by the tests below."""
+    cfg = pcfg(tmp_path_factory.mktemp("runs") / "a")
+    return cfg, train.train(cfg, quiet=True)
+
+
+# ------------------------------------------------------------------------------------- learning
+
+
+@pytest.mark.slow
+def test_learns_inverted_pendulum(tmp_path):
+    """`--preset smoke` with a small velocity Transformer: a random policy scores ~7."""
+    smoke = preset_for("inverted_pendulum", "smoke")
+    cfg = dataclasses.replace(
+        Config(),
+        **{**smoke, "eval_every": 0},  # evaluate once, at the end
+        env="inverted_pendulum",
+        preset="smoke",
+        d_model=32,
+        num_layers=1,
+        run_dir=str(tmp_path / "ip"),
+    )
+    assert (cfg.actor, cfg.critic, cfg.num_envs, cfg.batch_size) == ("flow", "quantile", 8, 64)
+    assert (cfg.updates_per_step, cfg.total_steps, cfg.learning_starts) == (8, 4000, 500)
+    r = train.train(cfg, quiet=True)
+    assert [rec["env_steps"] for rec in r.records] == list(range(400, 4001, 400))
+    for rec in r.records[1:]:  # the first chunk (400 steps) is all random actions
+        for k in ("critic_loss", "actor_loss", "alpha_loss", "q_mean", "critic_grad_norm"):
+            assert math.isfinite(rec[k]), (rec["env_steps"], k)
+    alpha = float(np.exp(r.state.learner.log_alpha))
+    assert abs(alpha - cfg.init_alpha) > 1e-3, alpha
+    assert r.records[0]["train_return"] < 15  # random actions
+    assert r.last_eval is not None and r.last_eval["eval_return"] > 30, r.last_eval
+    assert steps_on_disk(cfg.run_dir) == [4000]  # a Brax MJX state checkpoints (zero-size leaves)
+
+
+# ------------------------------------------------------------------------------------- resume
+
+
+def test_resume_is_bit_for_bit(run_a, tmp_path):
+    cfg_a, a = run_a
+    cfg_b = dataclasses.replace(cfg_a, run_dir=str(tmp_path / "b"))
+    first = train.train(cfg_b, quiet=True, stop_after_chunks=2)
+    assert first.interrupted and int(first.state.env_steps) == 2 * CHUNK
+    assert steps_on_disk(cfg_b.run_dir) == [2 * CHUNK]
+    rest = train.train(dataclasses.replace(cfg_b, restore=cfg_b.run_dir), quiet=True)
+    assert not rest.interrupted and int(rest.state.env_steps) == 6 * CHUNK
+
+    assert_trees_equal(a.state, rest.state)
+    # In memory (NaN train_return of chunks without a finished episode compares equal) ...
+    np.testing.assert_equal(without_timing(first.records + rest.records), without_timing(a.records))
+    # ... and on disk (NaN is null there).
+    recs_a, recs_b = read_metrics(cfg_a.run_dir), read_metrics(cfg_b.run_dir)
+    assert without_timing(recs_b) == without_timing(recs_a)
+    assert [r["env_steps"] for r in recs_b] == [CHUNK * i for i in range(1, 7)]
+    with_eval = [r["env_steps"] for r in recs_b if "eval_return" in r]
+    assert with_eval == [3 * CHUNK, 6 * CHUNK]  # one eval after the resume, one at the end
+    assert steps_on_disk(cfg_b.run_dir) == [2 * CHUNK, 3 * CHUNK, 6 * CHUNK]
+
+
+# ------------------------------------------------------------------------------------- eval
+
+
+def test_eval_only_reproduces_the_logged_evals(run_a, capsys):
+    cfg, a = run_a
+    recs = {r["env_steps"]: r for r in read_metrics(cfg.run_dir) if "eval_return" in r}
+    assert sorted(recs) == [3 * CHUNK, 6 * CHUNK] == steps_on_disk(cfg.run_dir)
+    for step, extra in ((6 * CHUNK, []), (3 * CHUNK, ["--checkpoint-step", str(3 * CHUNK)])):
+        assert cli.main(["--restore", cfg.run_dir, "--eval-only", "--json", *extra]) == 0
+        lines = capsys.readouterr().out.strip().splitlines()
+        assert len(lines) == 1
+        out = json.loads(lines[0])
+        assert out["checkpoint_step"] == step and out["eval_episodes"] == cfg.eval_episodes
+        for k in ("eval_return", "eval_return_std", "eval_return_min", "eval_length"):
+            assert out[k] == recs[step][k], (step, k)
+    assert a.last_eval["eval_return"] == recs[6 * CHUNK]["eval_return"]
+
+
+# ------------------------------------------------------------------------------------- outputs
+
+
+def test_run_dir_outputs(run_a):
+    cfg, _ = run_a
+    d = Path(cfg.run_dir)
+    saved = json.loads((d / "config.json").read_text())
+    assert saved["version"] == __version__ and Config.from_dict(saved) == cfg
+    recs = read_metrics(d)
+    assert [r["env_steps"] for r in recs] == [CHUNK * i for i in range(1, 7)]
+    with open(d / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [r["env_steps"] for r in recs]
+    assert float(rows[-1]["eval_return"]) == pytest.approx(recs[-1]["eval_return"])
+    assert rows[0]["eval_return"] == ""  # no eval after the first chunk
+    events = list((d / "tb").glob("events.out.tfevents.*"))
+    assert events and all(e.stat().st_size > 0 for e in events)
+    assert (d / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------------------------- NaN
+
+
+def test_nan_physics_resets_one_env_and_leaves_the_others_alone(run_a):
+    cfg, a = run_a
+    env = envs.make(cfg.env, episode_length=cfg.episode_length)
+    chunk = loop.build(cfg, env).train_chunk  # donates its argument: give it copies
+    clean = jax.tree.map(jnp.copy, a.state)
+    bad = jax.tree.map(jnp.copy, a.state)
+    bad = bad.replace(env=bad.env.replace(physics=bad.env.physics.at[0].set(jnp.nan)))
+    col = int(a.state.buffer.ptr)  # the column the chunk's first step writes
+    s_clean, m_clean = jax.device_get(chunk(clean))
+    s_bad, m_bad = jax.device_get(chunk(bad))
+
+    assert m_clean["nan_resets"] == 0 and m_bad["nan_resets"] == 1
+    assert m_bad["finite"] == 1.0 and m_bad["learning_iters"] == 16
+    for k in ("critic_loss", "actor_loss", "alpha_loss", "q_mean", "critic_grad_norm"):
+        assert np.isfinite(m_bad[k]), k
+    assert np.isfinite(s_bad.env.physics).all()  # env 0 was reset
+    first = jax.tree.map(lambda x: x[:, col], s_bad.buffer.data)
+    ref = jax.tree.map(lambda x: x[:, col], s_clean.buffer.data)
+    # The poisoned env's transition is masked out (reward and next_obs zeroed) ...
+    assert first.valid[0] == 0.0 and ref.valid[0] == 1.0
+    assert first.reward[0] == 0.0 and not first.next_obs[0].any()
+    np.testing.assert_array_equal(first.obs[0], ref.obs[0])
+    np.testing.assert_array_equal(first.action[0], ref.action[0])
+    # ... the other envs' transitions are those of the run without the NaN ...
+    for name in ("obs", "action", "reward", "next_obs", "terminated", "valid"):
+        np.testing.assert_array_equal(getattr(first, name)[1:], getattr(ref, name)[1:], name)
+    # ... and it is the only invalid transition in the buffer.
+    valid = s_bad.buffer.data.valid[:, : int(s_bad.buffer.size)]
+    assert valid.sum() == valid.size - 1
+
+
+# ------------------------------------------------------------------------------------- divergence
+
+
+def test_divergence_raises_exits_3_and_keeps_the_last_checkpoint(run_a, tmp_path, capsys):
+    """A replay buffer whose stored rewards are NaN (marked valid, so the mask cannot hide them)
+    makes the first critic loss non-finite."""
+    cfg_a, a = run_a
+    d = tmp_path / "div"
+    cfg = dataclasses.replace(cfg_a, run_dir=str(d), total_steps=9 * CHUNK, checkpoint_every=CHUNK)
+    data = a.state.buffer.data
+    poisoned = a.state.replace(
+        buffer=a.state.buffer.replace(data=data.replace(reward=jnp.full_like(data.reward, jnp.nan)))
+    )
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({**cfg.to_dict(), "version": __version__}))
+    shutil.copy(Path(cfg_a.run_dir) / "metrics.jsonl", d / "metrics.jsonl")
+    with Checkpointer(d) as ckpt:
+        ckpt.save(6 * CHUNK, poisoned, config=cfg.to_dict())
+
+    with pytest.raises(train.Diverged) as e:
+        train.train(dataclasses.replace(cfg, restore=str(d)), quiet=True)
+    msg = str(e.value)
+    assert "\n" not in msg and "non-finite critic_loss" in msg, msg
+    assert f"at env step {7 * CHUNK}" in msg, msg
+    assert steps_on_disk(d) == [6 * CHUNK]  # nothing saved from the diverged chunk
+    assert [r["env_steps"] for r in read_metrics(d)] == [CHUNK * i for i in range(1, 7)]
+
+    # Through the CLI (the resume diverges again, in the same way): exit status 3, the message on
+    # one line of stderr, and still no checkpoint from the bad state.
+    capsys.readouterr()
+    assert cli.main(["--restore", str(d)]) == cli.EXIT_DIVERGED == 3
+    assert capsys.readouterr().err == f"error: {msg}\n"
+    assert steps_on_disk(d) == [6 * CHUNK]
+
+
+# ------------------------------------------------------------------------------------- signals
+
+
+def start_run(cwd: Path, jax_cache: Path, **kw) -> subprocess.Popen:
+    """`run.py` on the point config in `cwd`, run dir `run` (relative), for ~1000 chunks."""
+    cfg = pcfg("run", total_steps=1000 * CHUNK, eval_every=0, **kw)
+    log = open(cwd / "run.log", "w")  # a file, not a pipe that could fill up and block the run
+    return subprocess.Popen(
+        [sys.executable, str(REPO / "run.py"), *flags(cfg)],
+        cwd=cwd,
+        env=subprocess_env(jax_cache),
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+
+
+def wait_for(cond, proc: subprocess.Popen, cwd: Path, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            proc.wait()
+            pytest.fail(
+                f"run ended or stalled (rc {proc.returncode}):\n{(cwd / 'run.log').read_text()}"
+            )
+        time.sleep(0.002)
+
+
+def test_kill_9_mid_save_resumes_from_the_last_complete_checkpoint(
+    tmp_path, jax_cache, monkeypatch, capsys
+):
+    proc = start_run(tmp_path, jax_cache, checkpoint_every=CHUNK)  # a save after every chunk
+    ckpts = tmp_path / "run" / "checkpoints"
+
+    def mid_save() -> bool:
+        names = os.listdir(ckpts) if ckpts.is_dir() else []
+        return any(n.isdigit() for n in names) and any(TMP_SUFFIX in n for n in names)
+
+    wait_for(mid_save, proc, tmp_path)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait(timeout=30) == -signal.SIGKILL
+    last = steps_on_disk(tmp_path / "run")[-1]
+    # Whether or not the kill left the in-flight save's tmp dir, plant a complete-looking one of a
+    # later step: a tmp dir is never a checkpoint.
+    shutil.copytree(ckpts / str(last), ckpts / f"{last + 100 * CHUNK}{TMP_SUFFIX}")
+
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert cli.main(["--restore", "run", "--total-steps", str(last + 2 * CHUNK)]) == 0
+    out = capsys.readouterr().out
+    assert f"resumed at step {last} " in out, out
+    assert steps_on_disk("run")[-1] == last + 2 * CHUNK
+    assert not [n for n in os.listdir(ckpts) if TMP_SUFFIX in n]  # stale tmp dirs removed
+    # Records the killed run logged past its last checkpoint were dropped: one per chunk.
+    recs = read_metrics("run")
+    assert [r["env_steps"] for r in recs] == list(range(CHUNK, last + 2 * CHUNK + 1, CHUNK))
+    assert "eval_return" in recs[-1]
+
+
+def test_sigterm_saves_exits_0_and_a_resume_without_the_buffer_refills_it(
+    tmp_path, jax_cache, monkeypatch
+):
+    """SIGTERM: the chunk finishes, is logged and saved, exit 0. The run does not save its buffer
+    (--no-checkpoint-buffer): the resume starts from an empty one and refills it first."""
+    proc = start_run(tmp_path, jax_cache, checkpoint_every=0, checkpoint_buffer=False)
+    run = tmp_path / "run"
+    metrics = run / "metrics.jsonl"
+    wait_for(
+        lambda: metrics.is_file() and len(metrics.read_text().splitlines()) >= 2, proc, tmp_path
+    )
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 0, (tmp_path / "run.log").read_text()
+    recs = read_metrics(run)
+    last = recs[-1]["env_steps"]
+    assert [r["env_steps"] for r in recs] == list(range(CHUNK, last + 1, CHUNK))
+    assert steps_on_disk(run) == [last]  # --checkpoint-every 0: saved only on the signal
+    assert f"stopped at env step {last};" in (tmp_path / "run.log").read_text()
+
+    cfg = Config.from_dict(json.loads((run / "config.json").read_text()))
+    assert cfg == pcfg("run", total_steps=1000 * CHUNK, eval_every=0, checkpoint_every=0,
+                       checkpoint_buffer=False)  # fmt: skip
+    env = envs.make(cfg.env, episode_length=cfg.episode_length)
+    abstract = jax.eval_shape(loop.build(cfg, env).init, jax.random.PRNGKey(0))
+    with Checkpointer(run, create=False) as ckpt:
+        assert ckpt.read_metadata()["buffer_saved"] is False
+        restored = ckpt.restore(abstract)
+    assert int(restored.env_steps) == last
+    assert int(restored.buffer.size) == 0 and int(restored.buffer.ptr) == 0
+    assert all(not np.asarray(x).any() for x in jax.tree.leaves(restored.buffer.data))
+
+    monkeypatch.chdir(tmp_path)
+    c = train.train(dataclasses.replace(cfg, restore="run", total_steps=last + CHUNK), quiet=True)
+    assert [r["env_steps"] for r in read_metrics("run")] == list(
+        range(CHUNK, last + CHUNK + 1, CHUNK)
+    )
+    assert steps_on_disk("run") == [last, last + CHUNK]
+    assert int(c.state.env_steps) == last + CHUNK
+    assert int(c.state.buffer.size) == 16  # only the chunk after the resume
+    # Learning ran from iteration 15 (learning_starts 64 = 16 iterations) to the stop after
+    # iteration L - 1. After the resume (iteration L) it waits until the empty buffer holds 16
+    # steps again: only the chunk's last iteration, L + 15, learns.
+    iters = last // cfg.num_envs
+    assert int(c.state.learner.num_updates) == cfg.updates_per_step * ((iters - 15) + 1)
+    assert math.isfinite(c.records[-1]["critic_loss"]) and math.isfinite(c.last_eval["eval_return"])
