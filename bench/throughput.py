@@ -160,9 +160,8 @@ def main() -> None:
     brax = next((r for r in rows if r["variant"] == "brax sac" and "error" not in r), None)
     raw = next((r for r in rows if r["variant"].startswith("raw") and "error" not in r), None)
     print(f"\n{a.env}, {a.num_envs} envs, batch {a.batch_size}, {a.updates} updates/env step")
-    print(
-        f"{'variant':24} {'env-steps/s':>12} {'upd/s':>8} {'compile':>8} {'peak GiB':>8} {'vs brax':>8}"
-    )
+    cols = f"{'env-steps/s':>12} {'upd/s':>8} {'compile':>8} {'peak GiB':>8} {'vs brax':>8}"
+    print(f"{'variant':24} {cols}")
     for r in rows:
         if "error" in r:
             print(f"{r['variant']:24} ERROR {r['error'][-200:]!r}")
