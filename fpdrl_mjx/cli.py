@@ -79,7 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     from fpdrl_mjx.config import ConfigError
 
     try:
+        if "--deterministic" in argv:
+            _deterministic_xla()  # before parsing: --restore opens Orbax, which starts JAX
         cfg = parse(argv)
+        if cfg.deterministic:
+            _deterministic_xla()
         from fpdrl_mjx import train as train_mod
 
         train_mod.check(cfg)
@@ -102,6 +106,13 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_DIVERGED
         raise
     return 0
+
+
+def _deterministic_xla() -> None:
+    """XLA reads its flags when the backend starts: this must run before the first jax op."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_deterministic_ops" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_gpu_deterministic_ops=true".strip()
 
 
 def _format_eval(out: dict) -> str:

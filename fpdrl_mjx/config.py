@@ -122,6 +122,10 @@ class Config:
     checkpoint_buffer: bool = True
     """Save the replay buffer in checkpoints (--no-checkpoint-buffer: smaller, resume refills)."""
 
+    deterministic: bool = False
+    """Deterministic GPU kernels (XLA --xla_gpu_deterministic_ops): same seed, same run on a
+    GPU too, at some speed cost. CPU runs are deterministic without it."""
+
     # --- run control (not part of the saved training config) ---
     max_minutes: float | None = None
     """Stop after this much training wall-clock (evaluate, checkpoint, exit 0); resumable."""

@@ -196,3 +196,12 @@ def test_config_round_trips_through_json():
     assert Config.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(ConfigError, match="unknown fields"):
         Config.from_dict({**cfg.to_dict(), "no_such_flag": 1})
+
+
+def test_deterministic_sets_the_xla_flag_once(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_foo=1")
+    cli._deterministic_xla()
+    cli._deterministic_xla()
+    import os
+
+    assert os.environ["XLA_FLAGS"] == "--xla_foo=1 --xla_gpu_deterministic_ops=true"
