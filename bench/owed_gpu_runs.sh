@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The GPU runs still owed (see BENCHMARKS.md), in the order to take them; each block fits one
+# device call of 10 minutes. Usage on the device machine:  bash bench/owed_gpu_runs.sh N
+# (carry .whl; results land in $OUT).
+set -u
+source bench/gpu_prelude.sh
+case "${1:-1}" in
+  1)  # issue 2: ~5 min of FP-DRL on ant at 2048 envs, then its metrics and plot
+      timeout 480 python run.py --env ant --num-envs 2048 --max-minutes 5 --eval-every 3145728 \
+        --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/ant 2>&1 | grep -v -iE "warn|warp" | tail -40
+      cp /tmp/ant/metrics.jsonl /tmp/ant/config.json /tmp/ant/curves.png "$OUT"/ ;;
+  2)  # issues 4 and 10: raw MJX stepping, variant by variant
+      timeout 560 python bench/env_step.py --envs ant humanoid --sizes 2048 8192 \
+        --variants brax ours mjx-direct brax-nocmdbuf --steps 100 --out "$OUT"/env_step.json 2>&1 \
+        | grep -v -iE "warn|warp" | tail -20 ;;
+  3)  # issue 4: whole-loop throughput, ours vs Brax SAC at equal batch / UTD / widths
+      timeout 560 python bench/throughput.py --env ant --num-envs 2048 --out "$OUT"/throughput.json 2>&1 \
+        | grep -v -iE "warn|warp" | tail -14 ;;
+esac
