@@ -38,6 +38,9 @@ class Config:
     """Critic: 'quantile' (distributional, N quantiles) or 'mean' (scalar twin Q, as SAC)."""
     seed: int = 0
     """Random seed: networks, env resets, exploration and minibatches all derive from it."""
+    num_seeds: int = 1
+    """Independent agents trained at once in one program (vmap), seeds seed..seed+N-1; each
+    equals the single-seed run of its seed. Metrics carry a 'seed' key."""
 
     # --- scale ---
     num_envs: int = 2048
@@ -191,7 +194,8 @@ RUN_CONTROL = (
 
 # Fields a resumed run may not change: they set the shapes of the saved state or the task.
 FIXED_ON_RESTORE = (
-    "env", "actor", "critic", "seed", "num_envs", "episode_length", "buffer_size", "flow_steps",
+    "env", "actor", "critic", "seed", "num_seeds", "num_envs", "episode_length", "buffer_size",
+    "flow_steps",
     "d_model", "num_layers", "num_heads", "num_quantiles", "critic_hidden", "actor_hidden",
     "normalize_obs", "max_grad_norm",
 )  # fmt: skip
@@ -231,6 +235,7 @@ def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> N
         f"at most --total-steps ({cfg.total_steps})",
     )
     need(cfg.seed >= 0, "seed", "an integer >= 0")
+    need(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1")
     need(cfg.total_steps < 2**31 - cfg.steps_per_chunk(), "total_steps", "below 2**31")
     need(
         cfg.num_envs % num_devices == 0,

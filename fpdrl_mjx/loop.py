@@ -63,7 +63,10 @@ def make_optimizer(lr: float, max_grad_norm: float | None) -> optax.GradientTran
 
 @dataclass(frozen=True)
 class Programs:
-    """The compiled pieces of one run. `trace_counts` counts how often each was traced."""
+    """The compiled pieces of one run. `trace_counts` counts how often each was traced.
+
+    With cfg.num_seeds > 1, `init` takes keys [S, 2] and `train_chunk` maps states with a
+    leading seed axis (metrics [S]); the policy functions stay per seed."""
 
     init: Callable[[jax.Array], TrainState]
     train_chunk: Callable[[TrainState], tuple[TrainState, Metrics]]
@@ -283,9 +286,11 @@ def build(cfg: Config, env: Any) -> Programs:
         state, ms = jax.lax.scan(iteration, state, None, length=cfg.iters_per_chunk())
         return state, summarize(ms)
 
+    # Several seeds: the same programs vmapped over a leading seed axis of the whole state.
+    over_seeds = jax.vmap if cfg.num_seeds > 1 else (lambda f: f)
     return Programs(
-        init=jax.jit(init),
-        train_chunk=jax.jit(train_chunk, donate_argnums=0),
+        init=jax.jit(over_seeds(init)),
+        train_chunk=jax.jit(over_seeds(train_chunk), donate_argnums=0),
         policy_mode=jax.jit(policy_mode),
         policy_sample=jax.jit(policy_sample),
         actor=actor,
@@ -298,7 +303,11 @@ def summarize(ms: Metrics) -> Metrics:
     """Reduce per-iteration metrics [T] to one value each for the chunk."""
     learned = ms["learned"]
     n_learn = jnp.sum(learned)
-    out = {k: jnp.sum(ms[k] * learned) / jnp.maximum(n_learn, 1.0) for k in UPDATE_KEYS}
+    # NaN, not 0, for a chunk without updates (before learning_starts): nothing was measured.
+    out = {
+        k: jnp.where(n_learn > 0, jnp.sum(ms[k] * learned) / jnp.maximum(n_learn, 1.0), jnp.nan)
+        for k in UPDATE_KEYS
+    }
     # A chunk is finite only if every update in it was (no averaging away of a NaN).
     out["finite"] = jnp.all(jnp.where(learned > 0, ms["finite"] > 0, True)).astype(jnp.float32)
     episodes = jnp.sum(ms["episodes"])

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,9 +65,36 @@ def check(cfg: Config) -> None:
     validate(cfg, envs.names(), num_devices=1)
 
 
+def seeds(cfg: Config) -> list[int]:
+    return [cfg.seed + i for i in range(cfg.num_seeds)]
+
+
+def init_key(cfg: Config) -> jax.Array:
+    """The init key [2] (or [S, 2] with several seeds: seed i's equals its single-seed run's)."""
+    keys = [jax.random.split(jax.random.PRNGKey(s))[0] for s in seeds(cfg)]
+    return keys[0] if cfg.num_seeds == 1 else jax.numpy.stack(keys)
+
+
 def eval_key(cfg: Config, env_steps: int) -> jax.Array:
     """The evaluation key at `env_steps`: the same in a run, its resume and --eval-only."""
-    return jax.random.fold_in(jax.random.split(jax.random.PRNGKey(cfg.seed))[1], env_steps)
+    keys = [
+        jax.random.fold_in(jax.random.split(jax.random.PRNGKey(s))[1], env_steps)
+        for s in seeds(cfg)
+    ]
+    return keys[0] if cfg.num_seeds == 1 else jax.numpy.stack(keys)
+
+
+def per_seed(cfg: Config, tree: dict[str, Any]) -> list[dict[str, Any]]:
+    """Host dicts of scalars, one per seed (leaves [S] with several seeds)."""
+    host = jax.device_get(tree)
+    if cfg.num_seeds == 1:
+        return [{k: float(v) for k, v in host.items()}]
+    return [{k: float(v[i]) for k, v in host.items()} for i in range(cfg.num_seeds)]
+
+
+def make_eval_fn(cfg: Config, env: Any, programs: loop.Programs) -> Any:
+    fn = evaluate.make_evaluate(env, max(cfg.eval_episodes, 1), eval_policy(cfg, programs))
+    return fn if cfg.num_seeds == 1 else jax.jit(jax.vmap(fn))
 
 
 def next_multiple(every: int, after: int) -> int | None:
@@ -123,7 +152,7 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
 
     env = make_env(cfg)
     programs = loop.build(cfg, env)
-    k_init = jax.random.split(jax.random.PRNGKey(cfg.seed))[0]
+    k_init = init_key(cfg)
     ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints, save_buffer=cfg.checkpoint_buffer)
     t0 = time.perf_counter()
     if resuming:
@@ -138,9 +167,9 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
         state = programs.init(jax.device_put(k_init, jax.devices()[0]))
     chunk_fn = programs.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
-    eval_fn = evaluate.make_evaluate(env, max(cfg.eval_episodes, 1), eval_policy(cfg, programs))
+    eval_fn = make_eval_fn(cfg, env, programs)
 
-    start = int(state.env_steps)
+    start = int(np.max(state.env_steps))
     result = Result(state=None, run_dir=run_dir, compile_s=compile_s)
     writer = MetricsWriter(run_dir, resume=resuming, resume_step=start if resuming else None)
     total = cfg.num_chunks() * cfg.steps_per_chunk()
@@ -163,23 +192,30 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
             for _ in range(start // cfg.steps_per_chunk(), cfg.num_chunks()):
                 t = time.perf_counter()
                 state, metrics = chunk_fn(state)
-                m = {k: float(v) for k, v in jax.device_get(metrics).items()}  # one sync a chunk
+                ms = per_seed(cfg, metrics)  # the one host sync of a chunk
                 dt = time.perf_counter() - t
-                env_steps = int(state.env_steps)
+                env_steps = int(np.max(state.env_steps))
                 chunks_done += 1
-                if m["finite"] < 1.0:
-                    bad = [k for k in loop.UPDATE_KEYS if not np.isfinite(m.get(k, 0.0))]
-                    raise Diverged(
-                        f"training diverged: non-finite {', '.join(bad) or 'gradient'} in the "
-                        f"chunk ending at env step {env_steps}; the last checkpoint is kept"
-                    )
-                record: dict[str, Any] = {
-                    "env_steps": env_steps,
-                    "wall_time_s": time.perf_counter() - wall0,
-                    "env_steps_per_s": cfg.steps_per_chunk() / dt,
-                    "updates_per_s": m["learning_iters"] * cfg.updates_per_step / dt,
-                    **{k: v for k, v in m.items() if k != "learning_iters"},
-                }
+                for seed, m in zip(seeds(cfg), ms, strict=True):
+                    if m["finite"] < 1.0:
+                        bad = [k for k in loop.UPDATE_KEYS if not np.isfinite(m.get(k, 0.0))]
+                        raise Diverged(
+                            f"training diverged: non-finite {', '.join(bad) or 'gradient'} in "
+                            f"the chunk ending at env step {env_steps}"
+                            + (f" (seed {seed})" if cfg.num_seeds > 1 else "")
+                            + "; the last checkpoint is kept"
+                        )
+                records: list[dict[str, Any]] = [
+                    {
+                        "env_steps": env_steps,
+                        **({"seed": seed} if cfg.num_seeds > 1 else {}),
+                        "wall_time_s": time.perf_counter() - wall0,
+                        "env_steps_per_s": cfg.steps_per_chunk() * cfg.num_seeds / dt,
+                        "updates_per_s": m["learning_iters"] * cfg.updates_per_step / dt,
+                        **{k: v for k, v in m.items() if k != "learning_iters"},
+                    }
+                    for seed, m in zip(seeds(cfg), ms, strict=True)
+                ]
                 out_of_time = cfg.max_minutes is not None and (
                     time.perf_counter() - t_start > 60 * cfg.max_minutes
                 )
@@ -187,20 +223,23 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
                 stopping = stop.signal is not None or chunks_done == stop_after_chunks
                 due = last or (next_eval is not None and env_steps >= next_eval)
                 if due and cfg.eval_episodes > 0:
-                    ev = run_eval(eval_fn, state, eval_key(cfg, env_steps))
-                    record.update(ev)
-                    result.last_eval = ev
+                    evs = run_eval(cfg, eval_fn, state, eval_key(cfg, env_steps))
+                    for record, ev in zip(records, evs, strict=True):
+                        record.update(ev)
+                    result.last_eval = evs[0] if cfg.num_seeds == 1 else mean_of(evs)
                     next_eval = next_multiple(cfg.eval_every, env_steps)
-                result.records.append(record)
-                writer.write(record)
+                for record in records:
+                    result.records.append(record)
+                    writer.write(record)
+                shown = records[0] if cfg.num_seeds == 1 else mean_of(records)
                 progress.update(
                     env_steps,
                     {
-                        "env_steps_per_s": record["env_steps_per_s"],
-                        "updates_per_s": record["updates_per_s"],
-                        "eval_return": record.get("eval_return"),
-                        "train_return": record["train_return"],
-                        "alpha": record["alpha"],
+                        "env_steps_per_s": shown["env_steps_per_s"],
+                        "updates_per_s": shown["updates_per_s"],
+                        "eval_return": shown.get("eval_return"),
+                        "train_return": shown["train_return"],
+                        "alpha": shown["alpha"],
                     },
                 )
                 if last or stopping or (next_ckpt is not None and env_steps >= next_ckpt):
@@ -244,9 +283,20 @@ def eval_policy(cfg: Config, programs: loop.Programs):
     return programs.policy_sample
 
 
-def run_eval(eval_fn: Any, state: Any, key: jax.Array) -> dict[str, float]:
-    returns, lengths = eval_fn(state.learner.actor, state.obs_norm, key)
-    return evaluate.summarize_returns(np.asarray(returns), np.asarray(lengths))
+def run_eval(cfg: Config, eval_fn: Any, state: Any, key: jax.Array) -> list[dict[str, float]]:
+    """Eval summaries, one per seed."""
+    returns, lengths = jax.device_get(eval_fn(state.learner.actor, state.obs_norm, key))
+    if cfg.num_seeds == 1:
+        return [evaluate.summarize_returns(returns, lengths)]
+    return [evaluate.summarize_returns(r, n) for r, n in zip(returns, lengths, strict=True)]
+
+
+def mean_of(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-key mean over seeds (for the progress line)."""
+    keys = [k for k, v in records[0].items() if isinstance(v, (int, float))]
+    with warnings.catch_warnings():  # all-NaN keys (no episode ended yet) stay NaN quietly
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return {k: float(np.nanmean([r.get(k, np.nan) for r in records])) for k in keys}
 
 
 def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
@@ -259,22 +309,31 @@ def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
     run_dir = Path(cfg.restore).absolute()  # Orbax needs absolute paths
     env = make_env(cfg)
     programs = loop.build(cfg, env)
-    k_init = jax.random.split(jax.random.PRNGKey(cfg.seed))[0]
     with Checkpointer(run_dir, keep=cfg.keep_checkpoints, create=False) as ckpt:
-        state = ckpt.restore(jax.eval_shape(programs.init, k_init), cfg.checkpoint_step)
-    steps = int(state.env_steps)
+        state = ckpt.restore(jax.eval_shape(programs.init, init_key(cfg)), cfg.checkpoint_step)
+    steps = int(np.max(state.env_steps))
     episodes = cfg.episodes or cfg.eval_episodes or 10
-    eval_fn = evaluate.make_evaluate(env, episodes, eval_policy(cfg, programs))
+    eval_cfg = dataclasses.replace(cfg, eval_episodes=episodes)
+    eval_fn = make_eval_fn(eval_cfg, env, programs)
+    returns, lengths = jax.device_get(
+        eval_fn(state.learner.actor, state.obs_norm, eval_key(cfg, steps))
+    )
     out: dict[str, Any] = {"env": cfg.env, "checkpoint_step": steps}
-    out.update(run_eval(eval_fn, state, eval_key(cfg, steps)))
+    out.update(evaluate.summarize_returns(returns.ravel(), lengths.ravel()))  # all episodes
+    if cfg.num_seeds > 1:
+        out["seeds"] = [
+            {"seed": s, **evaluate.summarize_returns(r, n)}
+            for s, r, n in zip(seeds(cfg), returns, lengths, strict=True)
+        ]
     if cfg.video:
         from fpdrl_mjx.video import render_episode
 
-        params, ns = state.learner.actor, state.obs_norm
+        first = (lambda x: x) if cfg.num_seeds == 1 else (lambda x: jax.tree.map(lambda y: y[0], x))
+        params, ns = first(state.learner.actor), first(state.obs_norm)
         frames = render_episode(
             env,
             lambda obs, key: programs.policy_mode(params, ns, obs),
-            eval_key(cfg, steps),
+            first(eval_key(cfg, steps)),
             out=Path(cfg.video),
         )
         out["video"] = cfg.video

@@ -34,6 +34,8 @@ from fpdrl_mjx.config import RUN_CONTROL, Config, flag
 from fpdrl_mjx.logger import read_metrics
 from fpdrl_mjx.presets import preset_for
 
+pytestmark = pytest.mark.usefixtures("jax_cache")
+
 REPO = Path(__file__).resolve().parents[1]
 CHUNK = TINY["log_every"]  # env steps of one chunk: 4 envs x 16 iterations
 assert CHUNK == TINY["num_envs"] * 16
@@ -78,23 +80,6 @@ def assert_trees_equal(a, b) -> None:
     assert jax.tree.structure(a) == jax.tree.structure(b) and len(la) == len(lb)
     for x, y in zip(la, lb, strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-
-
-@pytest.fixture(scope="module", autouse=True)
-def jax_cache(tmp_path_factory):
-    """A persistent compilation cache for this module (and its subprocesses); undone after."""
-    from jax.experimental.compilation_cache import compilation_cache as cc
-
-    path = tmp_path_factory.mktemp("jax-cache")
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
-    old = {n: getattr(jax.config, n) for n in names}
-    cc.reset_cache()
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    yield path
-    for n, v in old.items():
-        jax.config.update(n, v)
-    cc.reset_cache()
 
 
 def subprocess_env(jax_cache: Path) -> dict[str, str]:
