@@ -168,7 +168,7 @@ def build(cfg: Config, env: Any) -> Programs:
                 "actor_loss": a_loss,
                 "alpha_loss": al_loss,
                 "entropy": -losses.masked_mean(logp, valid),
-                "actor_grad_norm": optax.global_norm(a_grad),
+                "actor_grad_norm": optax.tree.norm(a_grad),
             }
             return actor_params, actor_opt, log_alpha, alpha_opt, m
 
@@ -197,7 +197,7 @@ def build(cfg: Config, env: Any) -> Programs:
         )
         mean_q = jnp.mean(pred, axis=-1)  # [2, B]
         spread = pred[..., -1] - pred[..., 0] if distributional else jnp.zeros_like(mean_q)
-        c_gnorm = optax.global_norm(c_grad)
+        c_gnorm = optax.tree.norm(c_grad)
         m = {
             "critic_loss": c_loss,
             "alpha": alpha,
