@@ -147,7 +147,7 @@ class Checkpointer:
     ):
         if keep < 1:
             raise CheckpointError(f"checkpoints to keep must be >= 1, got {keep}")
-        self.run_dir = Path(run_dir)
+        self.run_dir = Path(run_dir).absolute()  # Orbax refuses relative paths
         self.directory = self.run_dir / CHECKPOINT_DIR
         self.save_buffer = save_buffer
         if not create and not self.directory.is_dir():

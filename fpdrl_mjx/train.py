@@ -306,7 +306,7 @@ def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
     With the run's own episode count and seed it reproduces the eval logged at that step.
     """
     check(cfg)
-    run_dir = Path(cfg.restore).absolute()  # Orbax needs absolute paths
+    run_dir = Path(cfg.restore)
     env = make_env(cfg)
     programs = loop.build(cfg, env)
     with Checkpointer(run_dir, keep=cfg.keep_checkpoints, create=False) as ckpt:

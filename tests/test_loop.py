@@ -51,6 +51,7 @@ def test_state_types_stable_and_one_trace(point_programs):
     )
     assert spec0 == spec1
     assert progs.trace_counts["train_chunk"] == 1
+    assert progs.trace_counts["init"] == 1
     assert int(state.env_steps) == 3 * cfg.steps_per_chunk()
     m = jax.device_get(metrics)
     assert m["finite"] == 1.0 and m["learning_iters"] == cfg.iters_per_chunk()
@@ -101,3 +102,17 @@ def test_ablation_combinations_run(actor, critic):
     s, m = progs.train_chunk(progs.init(jax.random.PRNGKey(0)))
     m = jax.device_get(m)
     assert m["finite"] == 1.0 and np.isfinite(m["critic_loss"])
+
+
+def test_evaluation_compiles_once_across_chunks(point_programs):
+    from fpdrl_mjx import evaluate
+
+    cfg, env, progs = point_programs
+    policy = lambda params, ns, obs, key: progs.policy_mode(params, ns, obs)  # noqa: E731
+    eval_fn = evaluate.make_evaluate(env, 2, policy)
+    state = progs.init(jax.random.PRNGKey(1))
+    for i in range(3):
+        state, _ = progs.train_chunk(state)
+        returns, lengths = eval_fn(state.learner.actor, state.obs_norm, jax.random.PRNGKey(i))
+        assert np.all(np.isfinite(np.asarray(returns))) and np.all(np.asarray(lengths) >= 1)
+    assert eval_fn._cache_size() == 1
