@@ -11,8 +11,9 @@ from envs.base import EnvState, all_finite, finish_step, initial_state
 class Multimodal:
     """One-step bandit with two equal reward optima at a = (+-centre, 0, ..., 0).
 
-    Observation is the constant [1.0]; every step terminates. A unimodal Gaussian policy
-    tends to average the two modes, an expressive (flow) policy should commit to one.
+    Observation is the constant [1.0]; every step terminates. Under the max-entropy objective
+    an expressive (flow) policy covers both modes; a unimodal Gaussian spreads between them
+    and, trained long enough, collapses onto one (see fpdrl_mjx.demos.multimodal).
     """
 
     episode_length = 1  # every step terminates, so a time limit never applies
