@@ -26,7 +26,7 @@ format:
 	$(BIN)/ruff format . && $(BIN)/ruff check --fix .
 
 smoke:
-	$(BIN)/python run.py --env inverted_pendulum --num-envs 8 --batch-size 64 --total-steps 4000 --learning-starts 500
+	$(BIN)/python run.py --env inverted_pendulum --preset smoke
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache

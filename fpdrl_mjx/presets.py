@@ -69,8 +69,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         learning_starts=500,
         buffer_size=65_536,
         log_every=400,
-        eval_every=2000,
+        eval_every=800,
         eval_episodes=4,
+        d_model=32,  # a small velocity Transformer: the flow is ~17x a Gaussian per CPU update
+        num_layers=1,
     ),
 }
 

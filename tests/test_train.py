@@ -110,12 +110,11 @@ def test_learns_inverted_pendulum(tmp_path):
         **{**smoke, "eval_every": 0},  # evaluate once, at the end
         env="inverted_pendulum",
         preset="smoke",
-        d_model=32,
-        num_layers=1,
         run_dir=str(tmp_path / "ip"),
     )
     assert (cfg.actor, cfg.critic, cfg.num_envs, cfg.batch_size) == ("flow", "quantile", 8, 64)
     assert (cfg.updates_per_step, cfg.total_steps, cfg.learning_starts) == (8, 4000, 500)
+    assert (cfg.d_model, cfg.num_layers) == (32, 1)
     r = train.train(cfg, quiet=True)
     assert [rec["env_steps"] for rec in r.records] == list(range(400, 4001, 400))
     for rec in r.records[1:]:  # the first chunk (400 steps) is all random actions
