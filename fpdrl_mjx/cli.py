@@ -77,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     from fpdrl_mjx.checkpoint import CheckpointError
     from fpdrl_mjx.config import ConfigError
+    from fpdrl_mjx.train import Diverged
 
     try:
         if "--deterministic" in argv:
@@ -98,13 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except Exception as e:
-        from fpdrl_mjx.train import Diverged
-
-        if isinstance(e, Diverged):
-            print(f"error: {e}", file=sys.stderr)
-            return EXIT_DIVERGED
-        raise
+    except Diverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_DIVERGED
     return 0
 
 
