@@ -8,7 +8,10 @@ case "${1:-1}" in
   1)  # issue 2: ~5 min of FP-DRL on ant at 2048 envs, then its metrics and plot
       timeout 480 python run.py --env ant --num-envs 2048 --max-minutes 5 --eval-every 3145728 \
         --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/ant 2>&1 | grep -v -iE "warn|warp" | tail -40
-      cp /tmp/ant/metrics.jsonl /tmp/ant/config.json /tmp/ant/curves.png "$OUT"/ ;;
+      cp /tmp/ant/metrics.jsonl /tmp/ant/config.json /tmp/ant/curves.png "$OUT"/
+      # issue 10: where one env step's time goes (stages and kernels), ant at both sizes
+      timeout 150 python bench/profile_step.py --envs ant --sizes 2048 8192 --reps 10 \
+        --trace-steps 3 --out "$OUT"/profile.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
   2)  # issues 4 and 10: raw MJX stepping, variant by variant
       timeout 560 python bench/env_step.py --envs ant humanoid --sizes 2048 8192 \
         --variants brax ours mjx-direct brax-nocmdbuf --steps 100 --out "$OUT"/env_step.json 2>&1 \
