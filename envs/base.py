@@ -9,8 +9,14 @@ import flax
 import jax
 import jax.numpy as jnp
 
-# A batched reset: (key, num_envs) -> (physics, obs), with num_envs static.
-ResetFn = Callable[[jax.Array, int], tuple[Any, jax.Array]]
+# A batched reset: per-env keys [N, 2] -> (physics, obs) of N fresh envs.
+ResetFn = Callable[[jax.Array], tuple[Any, jax.Array]]
+
+
+def env_keys(key: jax.Array, env_id: jax.Array) -> jax.Array:
+    """[N] keys, env i's drawn from `key` and its global index alone: the same randomness
+    whichever device (and in whichever slice of the batch) the env lives on."""
+    return jax.vmap(jax.random.fold_in, (None, 0))(key, env_id)
 
 
 @flax.struct.dataclass
@@ -28,7 +34,8 @@ class EnvState:
     episode_return: jax.Array  # [N] f32 running return of the current episode
     done_return: jax.Array  # [N] f32 return of the episode that just ended (0 elsewhere)
     done_length: jax.Array  # [N] i32 length of the episode that just ended (0 elsewhere)
-    key: jax.Array  # single PRNG key for auto-reset randomness
+    env_id: jax.Array  # [N] i32 global index of each env (its randomness derives from it)
+    key: jax.Array  # single PRNG key for auto-reset randomness, shared by all envs
 
 
 @runtime_checkable
@@ -66,7 +73,17 @@ def select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
     return jax.tree.map(pick, on_true, on_false)
 
 
-def initial_state(physics: Any, obs: jax.Array, key: jax.Array) -> EnvState:
+def reset_batch(reset_fn: ResetFn, key: jax.Array, num_envs: int) -> EnvState:
+    """The EnvState of `num_envs` fresh envs with global indices 0..num_envs-1."""
+    key, sub = jax.random.split(key)
+    env_id = jnp.arange(num_envs, dtype=jnp.int32)
+    physics, obs = reset_fn(env_keys(sub, env_id))
+    return initial_state(physics, obs, key, env_id)
+
+
+def initial_state(
+    physics: Any, obs: jax.Array, key: jax.Array, env_id: jax.Array | None = None
+) -> EnvState:
     """Wraps a freshly reset batch into an EnvState with step-compatible dtypes."""
     n = obs.shape[0]
     obs = jnp.asarray(obs, jnp.float32)
@@ -85,6 +102,7 @@ def initial_state(physics: Any, obs: jax.Array, key: jax.Array) -> EnvState:
         episode_return=zf,
         done_return=zf,
         done_length=zi,
+        env_id=jnp.arange(n, dtype=jnp.int32) if env_id is None else env_id.astype(jnp.int32),
         key=key,
     )
 
@@ -104,7 +122,6 @@ def finish_step(
     `physics/obs/reward/terminated` are the raw post-step values, `finite` is [N] bool
     (False where the simulation blew up). The pre-reset observation survives as next_obs.
     """
-    n = obs.shape[0]
     key, reset_key = jax.random.split(state.key)
     nan = ~finite
     obs = jnp.asarray(obs, jnp.float32)
@@ -121,7 +138,7 @@ def finish_step(
     done_length = jnp.where(ended, step_count, 0).astype(jnp.int32)
 
     def with_reset() -> tuple[Any, jax.Array]:
-        fresh_physics, fresh_obs = reset_fn(reset_key, n)
+        fresh_physics, fresh_obs = reset_fn(env_keys(reset_key, state.env_id))
         fresh_obs = jnp.asarray(fresh_obs, jnp.float32)
         return select(done, fresh_physics, physics), jnp.where(done[:, None], fresh_obs, next_obs)
 
@@ -141,6 +158,7 @@ def finish_step(
         episode_return=jnp.where(done, 0.0, episode_return).astype(jnp.float32),
         done_return=done_return,
         done_length=done_length,
+        env_id=state.env_id,
         key=key,
     )
 

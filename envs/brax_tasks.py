@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 from brax import envs as brax_envs
 
-from envs.base import EnvState, all_finite, finish_step, initial_state, strong
+from envs.base import EnvState, all_finite, finish_step, reset_batch, strong
 
 # Our name -> Brax registry name.
 BRAX_NAMES: dict[str, str] = {
@@ -57,15 +57,12 @@ class BraxVecEnv:
     def __repr__(self) -> str:
         return f"BraxVecEnv({self.name!r}, episode_length={self.episode_length})"
 
-    def _reset_physics(self, key: jax.Array, num_envs: int) -> tuple[brax_envs.State, jax.Array]:
-        keys = jax.random.split(key, num_envs)
+    def _reset_physics(self, keys: jax.Array) -> tuple[brax_envs.State, jax.Array]:
         bstate = strong(jax.vmap(self.brax_env.reset)(keys), self._single_spec)
         return bstate, bstate.obs
 
     def reset(self, key: jax.Array, num_envs: int) -> EnvState:
-        key, sub = jax.random.split(key)
-        physics, obs = self._reset_physics(sub, num_envs)
-        return initial_state(physics, obs, key)
+        return reset_batch(self._reset_physics, key, num_envs)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         action = jnp.asarray(action, jnp.float32)

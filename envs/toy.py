@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs.base import EnvState, all_finite, finish_step, initial_state
+from envs.base import EnvState, all_finite, finish_step, reset_batch
 
 
 class Multimodal:
@@ -38,14 +38,12 @@ class Multimodal:
         d_neg = jnp.sum((action + offset) ** 2, axis=-1)
         return (jnp.exp(-d_pos * scale) + jnp.exp(-d_neg * scale)).astype(jnp.float32)
 
-    def _reset_physics(self, key: jax.Array, num_envs: int) -> tuple[jax.Array, jax.Array]:
-        del key
-        return jnp.zeros((num_envs,), jnp.float32), jnp.ones((num_envs, 1), jnp.float32)
+    def _reset_physics(self, keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+        n = keys.shape[0]
+        return jnp.zeros((n,), jnp.float32), jnp.ones((n, 1), jnp.float32)
 
     def reset(self, key: jax.Array, num_envs: int) -> EnvState:
-        key, sub = jax.random.split(key)
-        physics, obs = self._reset_physics(sub, num_envs)
-        return initial_state(physics, obs, key)
+        return reset_batch(self._reset_physics, key, num_envs)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         action = jnp.asarray(action, jnp.float32)
@@ -92,15 +90,13 @@ class PointMass:
     def __repr__(self) -> str:
         return f"PointMass(episode_length={self.episode_length})"
 
-    def _reset_physics(self, key: jax.Array, num_envs: int) -> tuple[jax.Array, jax.Array]:
-        pos = jax.random.uniform(key, (num_envs, 2), jnp.float32, -1.0, 1.0)
-        physics = jnp.concatenate([pos, jnp.zeros((num_envs, 2), jnp.float32)], axis=1)
+    def _reset_physics(self, keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+        pos = jax.vmap(lambda k: jax.random.uniform(k, (2,), jnp.float32, -1.0, 1.0))(keys)
+        physics = jnp.concatenate([pos, jnp.zeros_like(pos)], axis=1)
         return physics, physics
 
     def reset(self, key: jax.Array, num_envs: int) -> EnvState:
-        key, sub = jax.random.split(key)
-        physics, obs = self._reset_physics(sub, num_envs)
-        return initial_state(physics, obs, key)
+        return reset_batch(self._reset_physics, key, num_envs)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         action = jnp.asarray(action, jnp.float32)

@@ -44,7 +44,10 @@ class Config:
 
     # --- scale ---
     num_envs: int = 2048
-    """Simulations stepped in parallel."""
+    """Simulations stepped in parallel (all devices together)."""
+    num_devices: int | None = None
+    """Devices to shard the envs, replay buffer and batches over (data parallel, gradients
+    averaged); default all visible. Results do not depend on it beyond float rounding."""
     total_steps: int = 10_000_000
     """Environment steps to train for, summed over all envs (rounded up to whole chunks)."""
     episode_length: int = 1000
@@ -54,7 +57,7 @@ class Config:
     buffer_size: int = 4_194_304
     """Replay capacity in transitions, split evenly over the envs."""
     batch_size: int = 8192
-    """Minibatch size of each gradient update."""
+    """Minibatch size of each gradient update (all devices together)."""
     learning_starts: int = 65_536
     """Env steps of uniform random actions before learning starts."""
     updates_per_step: int = 8
@@ -205,8 +208,14 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> None:
-    """Raise ConfigError (one line naming the flag) on the first bad value."""
+def validate(
+    cfg: Config, env_names: tuple[str, ...], num_devices: int = 1, visible_devices: int | None = None
+) -> None:
+    """Raise ConfigError (one line naming the flag) on the first bad value.
+
+    `num_devices` is the device count the run will shard over; `visible_devices` how many the
+    backend has (checked against --num-devices when given).
+    """
 
     def need(ok: bool, field: str, allowed: str) -> None:
         if not ok:
@@ -237,10 +246,27 @@ def validate(cfg: Config, env_names: tuple[str, ...], num_devices: int = 1) -> N
     need(cfg.seed >= 0, "seed", "an integer >= 0")
     need(cfg.num_seeds >= 1, "num_seeds", "an integer >= 1")
     need(cfg.total_steps < 2**31 - cfg.steps_per_chunk(), "total_steps", "below 2**31")
+    need(cfg.num_devices is None or cfg.num_devices >= 1, "num_devices", "an integer >= 1")
+    if visible_devices is not None:
+        need(
+            cfg.num_devices is None or cfg.num_devices <= visible_devices,
+            "num_devices",
+            f"at most the {visible_devices} visible device(s)",
+        )
     need(
         cfg.num_envs % num_devices == 0,
         "num_envs",
         f"a multiple of the device count ({num_devices})",
+    )
+    need(
+        cfg.batch_size % num_devices == 0,
+        "batch_size",
+        f"a multiple of the device count ({num_devices})",
+    )
+    need(
+        cfg.batch_size * cfg.num_envs < 2**31,
+        "batch_size",
+        f"below 2**31 / --num-envs ({(2**31 - 1) // cfg.num_envs}) (stratified sampling index)",
     )
     need(
         cfg.buffer_size >= cfg.num_envs,

@@ -3,6 +3,14 @@
 Everything here is pure: `build(cfg, env)` returns the jitted functions, closed over the static
 config and the network definitions, never over mutable globals. The actor and critic kinds are
 values passed in (flow | gaussian, quantile | mean), not copies of the loop.
+
+Data parallel over a device mesh (`parallel.py`): `train_chunk` is a `shard_map` whose body sees
+this device's envs and buffer block. Every random draw is keyed by a global index (env id, batch
+row), never by where it runs, so a run on D devices takes the same steps as on one: each device
+samples its block of the global batch, the losses are its rows' share of the global mean, and
+the gradients of those shares are summed over the devices (one all-reduce per gradient). Every
+device then applies the same update, so the parameters stay replicated. (shard_map's check_vma
+typing is off: MJX's solver is not written for it; tests check the replication instead.)
 """
 
 from __future__ import annotations
@@ -15,11 +23,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import optax
+from jax.sharding import Mesh, PartitionSpec
 
+from envs.base import env_keys
 from fpdrl_mjx import buffer as replay
-from fpdrl_mjx import losses, normalizer
+from fpdrl_mjx import losses, normalizer, parallel
 from fpdrl_mjx.config import Config
 from fpdrl_mjx.networks import Actor, Critic, make_critic, make_flow_actor, make_gaussian_actor
+from fpdrl_mjx.parallel import AXIS
 from fpdrl_mjx.types import LearnerState, NormState, TrainState, Transition
 
 Metrics = dict[str, jax.Array]
@@ -66,7 +77,8 @@ class Programs:
     """The compiled pieces of one run. `trace_counts` counts how often each was traced.
 
     With cfg.num_seeds > 1, `init` takes keys [S, 2] and `train_chunk` maps states with a
-    leading seed axis (metrics [S]); the policy functions stay per seed."""
+    leading seed axis (metrics [S]); the policy functions stay per seed. `state_sharding` is
+    the TrainState's layout on `mesh` (what init returns and a restore must reproduce)."""
 
     init: Callable[[jax.Array], TrainState]
     train_chunk: Callable[[TrainState], tuple[TrainState, Metrics]]
@@ -75,10 +87,17 @@ class Programs:
     actor: Actor
     critic: Critic
     trace_counts: dict[str, int]
+    mesh: Mesh
+    state_sharding: Any
 
 
-def build(cfg: Config, env: Any) -> Programs:
-    """Build (not yet compile) the init and train_chunk programs for `cfg` on `env`."""
+def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
+    """Build (not yet compile) the init and train_chunk programs for `cfg` on `env`.
+
+    `mesh` defaults to cfg.num_devices devices (all visible if unset)."""
+    if mesh is None:
+        mesh = parallel.make_mesh(parallel.resolve_num_devices(cfg.num_devices))
+    num_shards = mesh.size
     obs_size, act_size = env.obs_size, env.action_size
     actor = make_actor(cfg, act_size)
     critic = make_critic_for(cfg)
@@ -92,6 +111,19 @@ def build(cfg: Config, env: Any) -> Programs:
 
     def norm(ns: NormState, obs: jax.Array) -> jax.Array:
         return normalizer.normalize(ns, obs, cfg.normalize_obs)
+
+    def total(x: Any) -> Any:
+        """Sum over the devices (inside the shard_map body)."""
+        return jax.lax.psum(x, AXIS)
+
+    def my_rows(x: jax.Array) -> jax.Array:
+        """This device's block of a global-batch array [batch_size, ...]."""
+        rows = cfg.batch_size // num_shards
+        return jax.lax.dynamic_slice_in_dim(x, jax.lax.axis_index(AXIS) * rows, rows)
+
+    def batch_keys(key: jax.Array) -> jax.Array:
+        """Per-row keys of this device's rows, cut from the global batch's."""
+        return my_rows(jax.random.split(key, cfg.batch_size))
 
     # ---------------------------------------------------------------- init
     def init(key: jax.Array) -> TrainState:
@@ -129,10 +161,11 @@ def build(cfg: Config, env: Any) -> Programs:
         k_next, k_pi = jax.random.split(key)
         obs, next_obs = norm(ns, batch.obs), norm(ns, batch.next_obs)
         valid = batch.valid
+        count = total(jnp.sum(valid))  # valid rows of the global batch
         alpha = jnp.exp(ls.log_alpha)
 
         # Critic: quantile Huber (or MSE) towards the entropy-augmented target.
-        next_action, next_logp = actor.sample(ls.actor, next_obs, k_next)
+        next_action, next_logp = actor.sample(ls.actor, next_obs, batch_keys(k_next))
         next_values = losses.combine_target_critics(
             critic.apply(ls.target_critic, next_obs, next_action), distributional
         )
@@ -143,31 +176,35 @@ def build(cfg: Config, env: Any) -> Programs:
 
         def critic_objective(params: Any) -> tuple[jax.Array, jax.Array]:
             pred = critic.apply(params, obs, batch.action)  # [2, B, N]
-            return losses.critic_loss(pred, y, distributional, cfg.kappa, valid), pred
+            return losses.critic_loss(pred, y, distributional, cfg.kappa, valid, count), pred
 
+        # This device's share of the loss; summed over the devices, the gradient is the batch's.
         (c_loss, pred), c_grad = jax.value_and_grad(critic_objective, has_aux=True)(ls.critic)
+        c_grad = total(c_grad)
         c_updates, critic_opt = critic_tx.update(c_grad, ls.critic_opt, ls.critic)
         critic_params = optax.apply_updates(ls.critic, c_updates)
 
         # Actor and temperature, every policy_delay critic updates.
         def policy_step(_: None) -> tuple[Any, Any, jax.Array, Any, Metrics]:
             def actor_objective(params: Any) -> tuple[jax.Array, jax.Array]:
-                action, logp = actor.sample(params, obs, k_pi)
+                action, logp = actor.sample(params, obs, batch_keys(k_pi))
                 q = critic.apply(critic_params, obs, action)
-                return losses.actor_loss(q, logp, alpha, valid), logp
+                return losses.actor_loss(q, logp, alpha, valid, count), logp
 
             (a_loss, logp), a_grad = jax.value_and_grad(actor_objective, has_aux=True)(ls.actor)
+            a_grad = total(a_grad)
             a_updates, actor_opt = actor_tx.update(a_grad, ls.actor_opt, ls.actor)
             actor_params = optax.apply_updates(ls.actor, a_updates)
             al_loss, al_grad = jax.value_and_grad(losses.alpha_loss)(
-                ls.log_alpha, logp, target_entropy, valid
+                ls.log_alpha, logp, target_entropy, valid, count
             )
+            al_grad = total(al_grad)
             al_updates, alpha_opt = alpha_tx.update(al_grad, ls.alpha_opt, ls.log_alpha)
             log_alpha = optax.apply_updates(ls.log_alpha, al_updates)
             m = {
-                "actor_loss": a_loss,
-                "alpha_loss": al_loss,
-                "entropy": -losses.masked_mean(logp, valid),
+                "actor_loss": total(a_loss),
+                "alpha_loss": total(al_loss),
+                "entropy": -total(losses.masked_mean(logp, valid, count)),
                 "actor_grad_norm": optax.tree.norm(a_grad),
             }
             return actor_params, actor_opt, log_alpha, alpha_opt, m
@@ -199,10 +236,10 @@ def build(cfg: Config, env: Any) -> Programs:
         spread = pred[..., -1] - pred[..., 0] if distributional else jnp.zeros_like(mean_q)
         c_gnorm = optax.tree.norm(c_grad)
         m = {
-            "critic_loss": c_loss,
+            "critic_loss": total(c_loss),
             "alpha": alpha,
-            "q_mean": losses.masked_mean(jnp.mean(mean_q, axis=0), valid),
-            "quantile_spread": losses.masked_mean(jnp.mean(spread, axis=0), valid),
+            "q_mean": total(losses.masked_mean(jnp.mean(mean_q, axis=0), valid, count)),
+            "quantile_spread": total(losses.masked_mean(jnp.mean(spread, axis=0), valid, count)),
             "critic_grad_norm": c_gnorm,
             **pm,
         }
@@ -215,7 +252,10 @@ def build(cfg: Config, env: Any) -> Programs:
     ) -> tuple[LearnerState, Metrics]:
         def one(ls: LearnerState, k: jax.Array) -> tuple[LearnerState, Metrics]:
             k_batch, k_upd = jax.random.split(k)
-            return update(ls, replay.sample(buf, k_batch, cfg.batch_size), ns, k_upd)
+            batch = replay.sample(
+                buf, k_batch, cfg.batch_size, num_shards=num_shards, shard=jax.lax.axis_index(AXIS)
+            )
+            return update(ls, batch, ns, k_upd)
 
         ls, ms = jax.lax.scan(one, ls, jax.random.split(key, cfg.updates_per_step))
         return ls, jax.tree.map(jnp.mean, ms)
@@ -237,11 +277,13 @@ def build(cfg: Config, env: Any) -> Programs:
     # ---------------------------------------------------------------- one vectorised env step
     def iteration(state: TrainState, _: None) -> tuple[TrainState, Metrics]:
         key, k_act, k_upd = jax.random.split(state.key, 3)
-        obs = state.env.obs
+        obs = state.env.obs  # this device's envs
+        act_keys = env_keys(k_act, state.env.env_id)  # by global env id: layout-independent
+        uniform = lambda k: jax.random.uniform(k, (act_size,), jnp.float32, -1.0, 1.0)
         action = jax.lax.cond(
             state.iteration < start_iters,
-            lambda: jax.random.uniform(k_act, (cfg.num_envs, act_size), jnp.float32, -1.0, 1.0),
-            lambda: policy_sample(state.learner.actor, state.obs_norm, obs, k_act),
+            lambda: jax.vmap(uniform)(act_keys),
+            lambda: policy_sample(state.learner.actor, state.obs_norm, obs, act_keys),
         )
         env_state = env.step(state.env, action)
         tr = Transition(
@@ -253,23 +295,28 @@ def build(cfg: Config, env: Any) -> Programs:
             valid=(~env_state.nan).astype(jnp.float32),
         )
         buf = replay.insert(state.buffer, tr)
-        ns = normalizer.update(state.obs_norm, obs) if cfg.normalize_obs else state.obs_norm
+        ns = (
+            normalizer.update(state.obs_norm, obs, axis_name=AXIS)
+            if cfg.normalize_obs
+            else state.obs_norm
+        )
         # Past learning_starts, and the buffer holds that many steps again: a run resumed from a
         # checkpoint without its buffer (--no-checkpoint-buffer) refills it before learning on.
         learn = (state.iteration + 1 >= start_iters) & (buf.size >= min(start_iters, buf.capacity))
         learner, um = jax.lax.cond(learn, updates, no_updates, state.learner, buf, ns, k_upd)
 
         done = (env_state.terminated | env_state.truncated).astype(jnp.float32)
-        m = {
-            **um,
-            "learned": learn.astype(jnp.float32),
-            "episodes": jnp.sum(done),
-            "return_sum": jnp.sum(done * env_state.done_return),
-            "length_sum": jnp.sum(done * env_state.done_length.astype(jnp.float32)),
-            "terminations": jnp.sum(env_state.terminated.astype(jnp.float32)),
-            "nan_resets": jnp.sum(env_state.nan.astype(jnp.float32)),
-            "reward_mean": jnp.mean(env_state.reward),
-        }
+        env_sums = total(
+            {
+                "episodes": jnp.sum(done),
+                "return_sum": jnp.sum(done * env_state.done_return),
+                "length_sum": jnp.sum(done * env_state.done_length.astype(jnp.float32)),
+                "terminations": jnp.sum(env_state.terminated.astype(jnp.float32)),
+                "nan_resets": jnp.sum(env_state.nan.astype(jnp.float32)),
+                "reward_mean": jnp.sum(env_state.reward) / cfg.num_envs,
+            }
+        )
+        m = {**um, "learned": learn.astype(jnp.float32), **env_sums}
         new_state = TrainState(
             learner=learner,
             obs_norm=ns,
@@ -286,17 +333,48 @@ def build(cfg: Config, env: Any) -> Programs:
         state, ms = jax.lax.scan(iteration, state, None, length=cfg.iters_per_chunk())
         return state, summarize(ms)
 
-    # Several seeds: the same programs vmapped over a leading seed axis of the whole state.
-    over_seeds = jax.vmap if cfg.num_seeds > 1 else (lambda f: f)
+    # Several seeds: the same programs vmapped over a leading seed axis of the whole state
+    # (inside each device). Devices: train_chunk's body runs per device on its env block.
+    seed_axis = cfg.num_seeds > 1
+    over_seeds = jax.vmap if seed_axis else (lambda f: f)
+    key_shape = jax.ShapeDtypeStruct((cfg.num_seeds, 2) if seed_axis else (2,), jnp.uint32)
+    specs = parallel.state_specs(
+        jax.eval_shape(over_seeds(_untraced(init, trace_counts, "init")), key_shape),
+        cfg.num_envs,
+        seed_axis,
+    )
+    state_sharding = parallel.shardings(mesh, specs)
+    sharded_chunk = jax.shard_map(
+        over_seeds(train_chunk),
+        mesh=mesh,
+        in_specs=(specs,),
+        out_specs=(specs, PartitionSpec()),
+        check_vma=False,
+    )
     return Programs(
-        init=jax.jit(over_seeds(init)),
-        train_chunk=jax.jit(over_seeds(train_chunk), donate_argnums=0),
+        init=jax.jit(over_seeds(init), out_shardings=state_sharding),
+        train_chunk=jax.jit(sharded_chunk, donate_argnums=0),
         policy_mode=jax.jit(policy_mode),
         policy_sample=jax.jit(policy_sample),
         actor=actor,
         critic=critic,
         trace_counts=trace_counts,
+        mesh=mesh,
+        state_sharding=state_sharding,
     )
+
+
+def _untraced(fn: Callable, counts: dict[str, int], name: str) -> Callable:
+    """`fn` for an abstract evaluation that must not count as one of its traces."""
+
+    def wrapped(*args: Any) -> Any:
+        before = counts[name]
+        try:
+            return fn(*args)
+        finally:
+            counts[name] = before
+
+    return wrapped
 
 
 def summarize(ms: Metrics) -> Metrics:

@@ -18,13 +18,23 @@ def init(obs_dim: int) -> NormState:
     )
 
 
-def update(ns: NormState, obs: jax.Array, weight: jax.Array | None = None) -> NormState:
-    """Fold a batch obs [N, obs_dim] (rows weighted 0/1 by `weight` [N]) into the statistics."""
+def update(
+    ns: NormState,
+    obs: jax.Array,
+    weight: jax.Array | None = None,
+    axis_name: str | None = None,
+) -> NormState:
+    """Fold a batch obs [N, obs_dim] (rows weighted 0/1 by `weight` [N]) into the statistics.
+
+    With `axis_name` (inside shard_map), the batch is the union of every device's rows along
+    that axis: the sums are all-reduced, so every device folds in the same global moments.
+    """
+    total = (lambda x: x) if axis_name is None else (lambda x: jax.lax.psum(x, axis_name))
     w = jnp.ones(obs.shape[:1], jnp.float32) if weight is None else weight.astype(jnp.float32)
-    n_b = jnp.sum(w)
+    n_b = total(jnp.sum(w))
     safe_n = jnp.maximum(n_b, 1.0)
-    mean_b = jnp.sum(w[:, None] * obs, axis=0) / safe_n
-    var_b = jnp.sum(w[:, None] * jnp.square(obs - mean_b), axis=0) / safe_n
+    mean_b = total(jnp.sum(w[:, None] * obs, axis=0)) / safe_n
+    var_b = total(jnp.sum(w[:, None] * jnp.square(obs - mean_b), axis=0)) / safe_n
     n = ns.count + n_b
     safe_tot = jnp.maximum(n, 1.0)
     delta = mean_b - ns.mean

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 import envs
-from fpdrl_mjx import __version__, evaluate, loop
+from fpdrl_mjx import __version__, evaluate, loop, parallel
 from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.config import Config, ConfigError, validate
 from fpdrl_mjx.logger import MetricsWriter, Progress, log_line
@@ -45,10 +45,12 @@ def default_run_dir(cfg: Config) -> Path:
     return Path("runs") / f"{cfg.env}-{cfg.actor}-{cfg.critic}-{cfg.seed}-{stamp}"
 
 
-def describe_devices() -> str:
+def describe_devices(used: int | None = None) -> str:
     devs = jax.devices()
     names = ", ".join(sorted({d.device_kind for d in devs}))
-    return f"JAX {jax.__version__} backend={jax.default_backend()} devices={len(devs)} ({names})"
+    n = f"{len(devs)}" if used in (None, len(devs)) else f"{used} of {len(devs)}"
+    hosts = f", {jax.process_count()} hosts" if jax.process_count() > 1 else ""
+    return f"JAX {jax.__version__} backend={jax.default_backend()} devices={n} ({names}{hosts})"
 
 
 def peak_memory_gb() -> float | None:
@@ -62,7 +64,9 @@ def make_env(cfg: Config) -> Any:
 
 
 def check(cfg: Config) -> None:
-    validate(cfg, envs.names(), num_devices=1)
+    visible = len(jax.devices())
+    n = parallel.resolve_num_devices(cfg.num_devices) if (cfg.num_devices or 0) <= visible else 1
+    validate(cfg, envs.names(), num_devices=n, visible_devices=visible)
 
 
 def seeds(cfg: Config) -> list[int]:
@@ -142,7 +146,7 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     except OSError as e:
         raise ConfigError(f"--run-dir: cannot write to {run_dir} ({e.strerror})") from None
     say = (lambda msg: None) if quiet else log_line
-    say(describe_devices())
+    say(describe_devices(parallel.resolve_num_devices(cfg.num_devices)))
     if jax.default_backend() == "cpu" and cfg.num_envs > 256:
         say(
             f"warning: --num-envs {cfg.num_envs} on CPU is a GPU workload; for a smoke run try "
@@ -157,14 +161,14 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     t0 = time.perf_counter()
     if resuming:
         try:
-            state = ckpt.restore(jax.eval_shape(programs.init, k_init), cfg.checkpoint_step)
+            state = ckpt.restore(abstract_state(programs, k_init), cfg.checkpoint_step)
         except BaseException:
             ckpt.close()  # else Orbax's threads outlive the failed resume
             raise
     else:
-        # Committed to the device like a restored state, so that a fresh run and its resume
+        # Laid out on the mesh like a restored state, so that a fresh run and its resume
         # compile the very same train_chunk (and eval) programs.
-        state = programs.init(jax.device_put(k_init, jax.devices()[0]))
+        state = programs.init(jax.device_put(k_init, parallel.replicated(programs.mesh)))
     chunk_fn = programs.train_chunk.lower(state).compile()
     compile_s = time.perf_counter() - t0
     eval_fn = make_eval_fn(cfg, env, programs)
@@ -266,6 +270,17 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     return result
 
 
+def abstract_state(programs: loop.Programs, k_init: jax.Array) -> Any:
+    """The TrainState's shapes with this run's mesh layout: a restore target (a checkpoint
+    written on N devices restores onto this run's M)."""
+    shapes = jax.eval_shape(programs.init, k_init)
+    return jax.tree.map(
+        lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
+        shapes,
+        programs.state_sharding,
+    )
+
+
 def _last_wall_time(run_dir: Path, step: int) -> float:
     """Wall-clock of the resumed run at `step`, so the curve against time continues."""
     from fpdrl_mjx.logger import read_metrics
@@ -310,7 +325,7 @@ def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
     env = make_env(cfg)
     programs = loop.build(cfg, env)
     with Checkpointer(run_dir, keep=cfg.keep_checkpoints, create=False) as ckpt:
-        state = ckpt.restore(jax.eval_shape(programs.init, init_key(cfg)), cfg.checkpoint_step)
+        state = ckpt.restore(abstract_state(programs, init_key(cfg)), cfg.checkpoint_step)
     steps = int(np.max(state.env_steps))
     episodes = cfg.episodes or cfg.eval_episodes or 10
     eval_cfg = dataclasses.replace(cfg, eval_episodes=episodes)

@@ -70,3 +70,27 @@ def test_sample_cost_does_not_depend_on_capacity():
         lowered = jax.jit(buffer.sample, static_argnums=2).lower(b, key, 64)
         cost.append(lowered.compile().cost_analysis()["flops"] if lowered else 0)
     assert cost[0] == cost[1]
+
+
+def test_sharded_sample_is_the_global_sample_sliced():
+    # Four shards of 2 envs each draw exactly the rows the 8-env buffer draws, in order.
+    n_env, n_sh, b = 8, 4, 16
+    buf = buffer.init(n_env, CAP, OBS, A)
+    rng = np.random.default_rng(0)
+    for _ in range(CAP):
+        v = jnp.asarray(rng.normal(size=n_env).astype(np.float32))
+        tr = Transition(obs=jnp.stack([v, v], -1), action=v[:, None], reward=v, next_obs=jnp.stack([v, v], -1),
+                        terminated=jnp.zeros(n_env), valid=jnp.ones(n_env))  # fmt: skip
+        buf = buffer.insert(buf, tr)
+    key = jax.random.PRNGKey(3)
+    whole = buffer.sample(buf, key, b).reward
+    per = n_env // n_sh
+    parts = []
+    for s in range(n_sh):
+        shard = buffer.Buffer(
+            data=jax.tree.map(lambda x, s=s: x[s * per : (s + 1) * per], buf.data),
+            ptr=buf.ptr,
+            size=buf.size,
+        )
+        parts.append(buffer.sample(shard, key, b, num_shards=n_sh, shard=s).reward)
+    np.testing.assert_array_equal(np.concatenate(parts), np.asarray(whole))

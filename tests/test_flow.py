@@ -223,7 +223,9 @@ def test_flow_actor_contract(d, trace, K, num_layers):
     act2, _ = sample(params, obs, jax.random.key(3))
     assert not np.allclose(np.asarray(act), np.asarray(act2))  # stochastic in the key
     # Near-identity init: u ~ a0, so (action, log_prob) are close to those of tanh(N(0, I)).
-    a0 = jax.random.normal(jax.random.split(jax.random.key(2))[0], (8, d))
+    # Row i's base noise comes from its own key: the first half of split(row key i).
+    row = jax.random.split(jax.random.key(2), 8)
+    a0 = jax.vmap(lambda k: jax.random.normal(jax.random.split(k)[0], (d,)))(row)
     _, lp_base = tanh_squash(a0, -0.5 * jnp.sum(a0**2, -1) - 0.5 * d * math.log(2 * math.pi))
     np.testing.assert_allclose(np.asarray(act), np.tanh(np.asarray(a0)), atol=0.1)
     np.testing.assert_allclose(np.asarray(logp), np.asarray(lp_base), atol=0.5)

@@ -9,6 +9,7 @@ from fpdrl_mjx.networks.flow import (
     flow_sample_and_logprob,
     make_flow_actor,
     resolve_trace,
+    row_keys,
     tanh_squash,
 )
 from fpdrl_mjx.networks.gaussian import GaussianPolicyNet, make_gaussian_actor
@@ -26,5 +27,6 @@ __all__ = [
     "make_flow_actor",
     "make_gaussian_actor",
     "resolve_trace",
+    "row_keys",
     "tanh_squash",
 ]

@@ -37,10 +37,25 @@ class Actor(NamedTuple):
     # (key, obs[B, obs_dim]) -> params
     init: Callable[[jax.Array, jax.Array], Params]
     # (params, obs[B, obs_dim], key) -> (action[B, d] in (-1, 1), log_prob[B]); reparameterised,
-    # so both outputs are differentiable w.r.t. params.
+    # so both outputs are differentiable w.r.t. params. `key` is one key or per-row keys [B, 2]:
+    # row i's noise comes from its own key alone (see `row_keys`).
     sample: Callable[[Params, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
     # (params, obs[B, obs_dim]) -> deterministic action[B, d] for evaluation
     mode: Callable[[Params, jax.Array], jax.Array]
+
+
+def row_keys(key: jax.Array, batch: int) -> jax.Array:
+    """Per-row keys [batch, 2]: `key` itself if it already is that, else split from it.
+
+    Drawing each row's noise from its own key makes a sample independent of how the batch is
+    laid out: rows split across devices draw exactly what the whole batch would.
+    """
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if key.ndim == (1 if typed else 2):
+        if key.shape[0] != batch:
+            raise ValueError(f"got {key.shape[0]} row keys for a batch of {batch}")
+        return key
+    return jax.random.split(key, batch)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -113,7 +128,7 @@ def euler_step_density(
         # E[eps^T J eps] = Tr(J) for Rademacher eps (E[eps eps^T] = I), one JVP per probe.
         dlogp = dt * jnp.mean(jnp.sum(eps * jeps, axis=-1))
     elif trace == "logdet":
-        jac_t = jax.vmap(jvp)(jnp.eye(d, dtype=a.dtype))  # [d, d] = J^T; det(J^T) = det(J)
+        jac_t = jax.vmap(jvp)(jnp.eye(d, dtype=a.dtype))  # [d, d] = J^T
         # The Euler map a -> a + dt v(t, a) has Jacobian I + dt J; its log|det| makes log_prob
         # the true density of the discrete sampler's output (no ODE discretisation error).
         _, dlogp = jnp.linalg.slogdet(jnp.eye(d, dtype=a.dtype) + dt * jac_t)
@@ -317,22 +332,21 @@ def make_flow_actor(
     def sample(params: Params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         batch = obs.shape[0]
         s_tok = net.apply(params, obs, method=FlowVelocityNet.encode_state)  # [B, d_model], once
-        k_noise, k_probe = jax.random.split(key)
-        a0 = jax.random.normal(k_noise, (batch, action_dim), obs.dtype)  # [B, d]
-        probe_keys = jax.random.split(k_probe, batch)  # [B] keys (unused unless hutchinson)
 
-        def one(s: jax.Array, a0_i: jax.Array, k: jax.Array) -> tuple[jax.Array, jax.Array]:
+        def one(s: jax.Array, k: jax.Array) -> tuple[jax.Array, jax.Array]:
+            k_noise, k_probe = jax.random.split(k)  # probes unused unless hutchinson
+            a0 = jax.random.normal(k_noise, (action_dim,), obs.dtype)
             u, logp_u = flow_sample_and_logprob(
                 velocity_fn(params, s),
-                a0_i,
-                k,
+                a0,
+                k_probe,
                 flow_steps=flow_steps,
                 trace=trace,
                 hutchinson_probes=hutchinson_probes,
             )
             return tanh_squash(u, logp_u)
 
-        return jax.vmap(one)(s_tok, a0, probe_keys)  # ([B, d], [B])
+        return jax.vmap(one)(s_tok, row_keys(key, batch))  # ([B, d], [B])
 
     def mode(params: Params, obs: jax.Array) -> jax.Array:
         s_tok = net.apply(params, obs, method=FlowVelocityNet.encode_state)  # [B, d_model]

@@ -9,7 +9,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fpdrl_mjx.networks.flow import Actor, Params, tanh_squash
+from fpdrl_mjx.networks.flow import Actor, Params, row_keys, tanh_squash
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -56,7 +56,8 @@ def make_gaussian_actor(
 
     def sample(params: Params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         mean, log_std = net.apply(params, obs)  # [B, d] each
-        eps = jax.random.normal(key, mean.shape, mean.dtype)  # [B, d]
+        keys = row_keys(key, mean.shape[0])  # each row's noise from its own key
+        eps = jax.vmap(lambda k: jax.random.normal(k, mean.shape[1:], mean.dtype))(keys)
         u = mean + jnp.exp(log_std) * eps  # reparameterised pre-tanh sample
         # log N(u; mean, std) written via eps = (u - mean) / std, which is exact and avoids
         # dividing by a tiny std.
