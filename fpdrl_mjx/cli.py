@@ -82,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if "--deterministic" in argv:
             _deterministic_xla()  # before parsing: --restore opens Orbax, which starts JAX
+        from fpdrl_mjx.parallel import initialize_distributed
+
+        initialize_distributed()  # several hosts: join before JAX starts its backend
         cfg = parse(argv)
         if cfg.deterministic:
             _deterministic_xla()

@@ -136,13 +136,16 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     """
     check(cfg)
     resuming = cfg.restore is not None
+    primary = jax.process_index() == 0  # of several hosts, one logs; all take part in the rest
+    quiet = quiet or not primary
     # Absolute: Orbax refuses relative checkpoint paths (the default runs/... is relative).
     run_dir = Path(cfg.restore if resuming else (cfg.run_dir or default_run_dir(cfg))).absolute()
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(
-            json.dumps({**cfg.to_dict(), "version": __version__}, indent=2)
-        )
+        if primary:
+            (run_dir / "config.json").write_text(
+                json.dumps({**cfg.to_dict(), "version": __version__}, indent=2)
+            )
     except OSError as e:
         raise ConfigError(f"--run-dir: cannot write to {run_dir} ({e.strerror})") from None
     say = (lambda msg: None) if quiet else log_line
@@ -175,7 +178,11 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
 
     start = int(np.max(state.env_steps))
     result = Result(state=None, run_dir=run_dir, compile_s=compile_s)
-    writer = MetricsWriter(run_dir, resume=resuming, resume_step=start if resuming else None)
+    writer = (
+        MetricsWriter(run_dir, resume=resuming, resume_step=start if resuming else None)
+        if primary
+        else _NoWriter()
+    )
     total = cfg.num_chunks() * cfg.steps_per_chunk()
     progress = Progress(total, start_steps=start, enabled=not quiet)
     progress.compile_done(compile_s)
@@ -262,12 +269,22 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     mem = peak_memory_gb()
     if mem is not None:
         say(f"peak device memory {mem:.2f} GiB")
-    if any("eval_return" in r for r in result.records):
+    if primary and any("eval_return" in r for r in result.records):
         from fpdrl_mjx.plot import plot_runs
 
         plot_runs([run_dir], run_dir / "curves.png")
     result.state = state
     return result
+
+
+class _NoWriter:
+    """The metrics writer of a non-primary host: writes nothing."""
+
+    def write(self, record: dict[str, Any]) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def abstract_state(programs: loop.Programs, k_init: jax.Array) -> Any:

@@ -1,0 +1,136 @@
+"""Data parallel over devices: 4 (forced host) devices take the same steps as 1.
+
+The device count of a JAX process is fixed when its backend starts, so the runs happen in a
+subprocess started with XLA_FLAGS=--xla_force_host_platform_device_count=4 (this file run as a
+script); it writes what it measured as JSON, and the assertions are made here.
+"""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+HERE = Path(__file__).resolve().parent
+
+
+def _cfg(tmp: Path, name: str, **kw):
+    from test_loop import tiny
+
+    base = tiny(
+        num_envs=8, batch_size=32, total_steps=512, log_every=128, eval_every=0, eval_episodes=0
+    )
+    return dataclasses.replace(base, run_dir=str(tmp / name), **kw)
+
+
+def _learner(state) -> list[np.ndarray]:
+    import jax
+
+    return [np.asarray(x) for x in jax.tree.leaves(state.learner)]
+
+
+def _replicas_identical(state) -> bool:
+    """Every replicated leaf holds bit-identical copies on all of its devices."""
+    import jax
+
+    for leaf in jax.tree.leaves((state.learner, state.obs_norm)):
+        shards = [np.asarray(s.data) for s in leaf.addressable_shards]
+        if len(shards) > 1 and not all(np.array_equal(shards[0], s) for s in shards[1:]):
+            return False
+    return True
+
+
+def _child(tmp: Path) -> dict:
+    import jax
+
+    from fpdrl_mjx import train
+
+    assert len(jax.devices()) == 4, jax.devices()
+    out: dict = {}
+    one = train.train(_cfg(tmp, "d1", num_devices=1), quiet=True)
+    four = train.train(_cfg(tmp, "d4", num_devices=4), quiet=True)
+    out["param_max_diff"] = max(
+        float(np.max(np.abs(a - b))) for a, b in zip(_learner(one.state), _learner(four.state))
+    )
+    out["env_obs_max_diff"] = float(
+        np.max(np.abs(np.asarray(one.state.env.obs) - np.asarray(four.state.env.obs)))
+    )
+    out["metrics"] = {
+        k: [[r[k] for r in one.records], [r[k] for r in four.records]]
+        for k in ("critic_loss", "alpha", "train_return", "q_mean", "episodes")
+    }
+    out["buffer_sharding_devices"] = len(four.state.buffer.data.obs.sharding.device_set)
+    out["replicated"] = _replicas_identical(four.state)
+
+    # Checkpoint written on 4 devices, resumed on 2: the same as running on without a stop.
+    part = train.train(_cfg(tmp, "ck", num_devices=4), quiet=True, stop_after_chunks=2)
+    assert part.interrupted
+    resumed = train.train(
+        dataclasses.replace(_cfg(tmp, "ck", num_devices=2), restore=str(tmp / "ck")), quiet=True
+    )
+    out["resume_devices"] = len(resumed.state.buffer.data.obs.sharding.device_set)
+    out["resume_param_max_diff"] = max(
+        float(np.max(np.abs(a - b))) for a, b in zip(_learner(resumed.state), _learner(four.state))
+    )
+
+    # Seeds and devices together: 2 seeds on 4 devices equal 2 seeds on 1.
+    s1 = train.train(_cfg(tmp, "s1", num_devices=1, num_seeds=2), quiet=True)
+    s4 = train.train(_cfg(tmp, "s4", num_devices=4, num_seeds=2), quiet=True)
+    out["seeds_param_max_diff"] = max(
+        float(np.max(np.abs(a - b))) for a, b in zip(_learner(s1.state), _learner(s4.state))
+    )
+    out["seeds_differ"] = not np.allclose(
+        np.asarray(jax.tree.leaves(s4.state.learner.actor)[0])[0],
+        np.asarray(jax.tree.leaves(s4.state.learner.actor)[0])[1],
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def measured(tmp_path_factory) -> dict:
+    tmp = tmp_path_factory.mktemp("devices")
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(HERE.parent), env.get("PYTHONPATH", "")])
+    r = subprocess.run(
+        [sys.executable, __file__, str(tmp)], env=env, capture_output=True, text=True, timeout=900
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads((tmp / "result.json").read_text())
+
+
+def test_four_devices_match_one(measured):
+    # Same global batch, same random draws: float drift only (sums split over devices).
+    assert measured["param_max_diff"] < 2e-4, measured["param_max_diff"]
+    assert measured["env_obs_max_diff"] < 1e-3
+    one, four = measured["metrics"]["critic_loss"]
+    np.testing.assert_allclose(four, one, rtol=1e-3, atol=1e-4)
+    for k in ("alpha", "q_mean", "train_return", "episodes"):
+        a, b = measured["metrics"][k]
+        np.testing.assert_allclose(np.asarray(b, float), np.asarray(a, float), rtol=1e-3, atol=1e-3)
+
+
+def test_envs_and_buffer_are_split_and_params_replicated(measured):
+    assert measured["buffer_sharding_devices"] == 4
+    assert measured["replicated"]
+
+
+def test_checkpoint_from_four_devices_resumes_on_two(measured):
+    assert measured["resume_devices"] == 2
+    assert measured["resume_param_max_diff"] < 2e-4
+
+
+def test_seeds_and_devices_compose(measured):
+    assert measured["seeds_param_max_diff"] < 2e-4
+    assert measured["seeds_differ"]
+
+
+if __name__ == "__main__":
+    tmp_dir = Path(sys.argv[1])
+    result = _child(tmp_dir)
+    (tmp_dir / "result.json").write_text(json.dumps(result))
