@@ -57,12 +57,15 @@ def stages(env_name: str, n: int, reps: int) -> dict:
         "euler": mjx.euler,
         "mjx.step": mjx.step,
     }
-    out = {"env": env_name, "num_envs": n, "n_frames": int(env._n_frames),
-           "solver_iterations": int(m.opt.iterations), "ls_iterations": int(m.opt.ls_iterations)}  # fmt: skip
+    out = {
+        "env": env_name, "num_envs": n, "n_frames": int(env._n_frames),
+        "solver_iterations": int(m.opt.iterations), "ls_iterations": int(m.opt.ls_iterations),
+    }  # fmt: skip
     for name, f in parts.items():
         vf = jax.vmap(lambda dd, f=f: f(m, dd))
         out[name + "_ms"] = 1000 * _time_scan(vf, d, reps)
-    out["sum_of_stages_ms"] = sum(v for k, v in out.items() if k.endswith("_ms") and k != "mjx.step_ms")
+    stage_ms = [v for k, v in out.items() if k.endswith("_ms") and k != "mjx.step_ms"]
+    out["sum_of_stages_ms"] = sum(stage_ms)
     out["env_step_ms_est"] = out["mjx.step_ms"] * out["n_frames"]
     return out
 
@@ -148,7 +151,7 @@ def main() -> None:
     print(f"\ndevice {res['device']}, jax {res['jax']}")
     print(f"{'env':10} {'envs':>6} {'step ms':>8} {'pos':>6} {'vel':>6} {'act':>6} {'acc':>6} "
           f"{'solve':>6} {'euler':>6} | {'kern/step':>9} {'busy':>5} {'us/kern':>7}")  # fmt: skip
-    for s, k in zip(res["stages"], res["kernels"]):
+    for s, k in zip(res["stages"], res["kernels"], strict=True):
         if "error" in s or "error" in k:
             print(f"{s['env']:10} {s['num_envs']:>6} ERROR {s.get('error', k.get('error'))[-60:]}")
             continue

@@ -209,7 +209,10 @@ def flag(name: str) -> str:
 
 
 def validate(
-    cfg: Config, env_names: tuple[str, ...], num_devices: int = 1, visible_devices: int | None = None
+    cfg: Config,
+    env_names: tuple[str, ...],
+    num_devices: int = 1,
+    visible_devices: int | None = None,
 ) -> None:
     """Raise ConfigError (one line naming the flag) on the first bad value.
 

@@ -46,9 +46,7 @@ def quantile_huber_loss(
     return masked_mean(per_sample, valid, count)
 
 
-def masked_mean(
-    x: jax.Array, valid: jax.Array | None, count: jax.Array | None = None
-) -> jax.Array:
+def masked_mean(x: jax.Array, valid: jax.Array | None, count: jax.Array | None = None) -> jax.Array:
     """sum(x * valid) / count, count defaulting to sum(valid) (and to len(x) without a mask)."""
     if valid is None:
         valid = jnp.ones_like(x)

@@ -57,6 +57,24 @@ def algorithm_name(actor: str, critic: str) -> str:
     return ALGORITHMS.get((actor, critic), f"{actor}+{critic}")
 
 
+def variant_name(config: dict[str, Any]) -> str:
+    """The algorithm name plus the ablated settings that differ from the defaults:
+    'FP-DRL (N=16)', 'FP-DRL (K=7)', so that ablation runs are not pooled together."""
+    from fpdrl_mjx.config import Config
+
+    name = algorithm_name(config["actor"], config["critic"])
+    extra = []
+    if config["critic"] == "quantile" and config.get("num_quantiles", Config.num_quantiles) != (
+        Config.num_quantiles
+    ):
+        extra.append(f"N={config['num_quantiles']}")
+    if config["actor"] == "flow" and config.get("flow_steps", Config.flow_steps) != (
+        Config.flow_steps
+    ):
+        extra.append(f"K={config['flow_steps']}")
+    return f"{name} ({', '.join(extra)})" if extra else name
+
+
 def _finite(value: Any) -> float | None:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return None
@@ -128,7 +146,7 @@ def collect(run_dirs: Sequence[Path | str]) -> Results:
     results: Results = {}
     for run_dir in map(Path, run_dirs):
         config, records = _read_run(run_dir)
-        env, algo = str(config["env"]), algorithm_name(config["actor"], config["critic"])
+        env, algo = str(config["env"]), variant_name(config)
         by_seed: dict[Any, list[dict[str, Any]]] = {}
         for rec in records:
             by_seed.setdefault(rec.get("seed", config.get("seed")), []).append(rec)

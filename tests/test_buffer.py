@@ -79,8 +79,9 @@ def test_sharded_sample_is_the_global_sample_sliced():
     rng = np.random.default_rng(0)
     for _ in range(CAP):
         v = jnp.asarray(rng.normal(size=n_env).astype(np.float32))
-        tr = Transition(obs=jnp.stack([v, v], -1), action=v[:, None], reward=v, next_obs=jnp.stack([v, v], -1),
-                        terminated=jnp.zeros(n_env), valid=jnp.ones(n_env))  # fmt: skip
+        o = jnp.stack([v, v], -1)
+        z, one = jnp.zeros(n_env), jnp.ones(n_env)
+        tr = Transition(obs=o, action=v[:, None], reward=v, next_obs=o, terminated=z, valid=one)
         buf = buffer.insert(buf, tr)
     key = jax.random.PRNGKey(3)
     whole = buffer.sample(buf, key, b).reward

@@ -49,6 +49,8 @@ FLAG_ERRORS = {
     "heads-not-dividing-d-model": (["--d-model", "16", "--num-heads", "3"], "--num-heads"),
     "restore-missing": (["--restore", "missing"], "--restore"),
     "eval-only-without-restore": (["--eval-only"], "--eval-only"),
+    "more-devices-than-visible": (["--num-devices", "64"], "--num-devices"),
+    "num-devices-0": (["--num-devices", "0"], "--num-devices"),
 }
 
 
@@ -96,6 +98,8 @@ def test_num_envs_must_split_over_the_devices():
     with pytest.raises(ConfigError, match=r"^--num-envs: got 6, .*device count \(4\)"):
         validate(tiny(num_envs=6), names, num_devices=4)
     validate(tiny(num_envs=8), names, num_devices=4)
+    with pytest.raises(ConfigError, match=r"^--batch-size: got 30, .*device count \(4\)"):
+        validate(tiny(num_envs=8, batch_size=30), names, num_devices=4)
 
 
 def test_help_lists_presets_and_documents_the_flags(capsys):

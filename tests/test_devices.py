@@ -33,6 +33,11 @@ def _learner(state) -> list[np.ndarray]:
     return [np.asarray(x) for x in jax.tree.leaves(state.learner)]
 
 
+def _max_diff(a, b) -> float:
+    pairs = zip(_learner(a), _learner(b), strict=True)
+    return max(float(np.max(np.abs(x - y))) for x, y in pairs)
+
+
 def _replicas_identical(state) -> bool:
     """Every replicated leaf holds bit-identical copies on all of its devices."""
     import jax
@@ -53,9 +58,7 @@ def _child(tmp: Path) -> dict:
     out: dict = {}
     one = train.train(_cfg(tmp, "d1", num_devices=1), quiet=True)
     four = train.train(_cfg(tmp, "d4", num_devices=4), quiet=True)
-    out["param_max_diff"] = max(
-        float(np.max(np.abs(a - b))) for a, b in zip(_learner(one.state), _learner(four.state))
-    )
+    out["param_max_diff"] = _max_diff(one.state, four.state)
     out["env_obs_max_diff"] = float(
         np.max(np.abs(np.asarray(one.state.env.obs) - np.asarray(four.state.env.obs)))
     )
@@ -73,16 +76,12 @@ def _child(tmp: Path) -> dict:
         dataclasses.replace(_cfg(tmp, "ck", num_devices=2), restore=str(tmp / "ck")), quiet=True
     )
     out["resume_devices"] = len(resumed.state.buffer.data.obs.sharding.device_set)
-    out["resume_param_max_diff"] = max(
-        float(np.max(np.abs(a - b))) for a, b in zip(_learner(resumed.state), _learner(four.state))
-    )
+    out["resume_param_max_diff"] = _max_diff(resumed.state, four.state)
 
     # Seeds and devices together: 2 seeds on 4 devices equal 2 seeds on 1.
     s1 = train.train(_cfg(tmp, "s1", num_devices=1, num_seeds=2), quiet=True)
     s4 = train.train(_cfg(tmp, "s4", num_devices=4, num_seeds=2), quiet=True)
-    out["seeds_param_max_diff"] = max(
-        float(np.max(np.abs(a - b))) for a, b in zip(_learner(s1.state), _learner(s4.state))
-    )
+    out["seeds_param_max_diff"] = _max_diff(s1.state, s4.state)
     out["seeds_differ"] = not np.allclose(
         np.asarray(jax.tree.leaves(s4.state.learner.actor)[0])[0],
         np.asarray(jax.tree.leaves(s4.state.learner.actor)[0])[1],
@@ -94,7 +93,7 @@ def _child(tmp: Path) -> dict:
 def measured(tmp_path_factory) -> dict:
     tmp = tmp_path_factory.mktemp("devices")
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4")
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(HERE.parent), env.get("PYTHONPATH", "")])
     r = subprocess.run(
