@@ -55,22 +55,8 @@ def run_ours(a: argparse.Namespace, actor: str, critic: str) -> dict:
 def run_brax_sac(a: argparse.Namespace) -> dict:
     import functools
 
-    import jax
-    import jax.numpy as jnp
-
-    # Brax 0.14.2 calls jax.device_put_replicated, which current JAX removed: put it back here,
-    # broadcasting each leaf to a leading device axis.
-    if not hasattr(jax, "device_put_replicated"):
-
-        def device_put_replicated(x, devices):
-            n = len(devices)
-            mesh = jax.sharding.Mesh(devices, ("d",))
-            spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
-            return jax.tree.map(
-                lambda v: jax.device_put(jnp.broadcast_to(v, (n, *jnp.shape(v))), spec), x
-            )
-
-        jax.device_put_replicated = device_put_replicated
+    sys.path.insert(0, os.path.dirname(__file__))
+    import brax_compat  # noqa: F401  (jax.device_put_replicated for brax 0.14.2)
     from brax import envs as benvs
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac

@@ -1,0 +1,97 @@
+"""The paper's ablations: actor x critic, quantiles N, flow steps K, at the same budget and seeds.
+
+Each variant is one `run.py` process training `--num-seeds` seeds at once (vmapped), with the same
+env steps, seeds and everything else; then one plot of all curves and the paper's table
+(`fpdrl_mjx.report`: per seed the best eval in the last 10% of training, mean +- std).
+
+    python bench/ablations.py --env halfcheetah --total-steps 2000000 --out-dir $OUT/abl
+    python bench/ablations.py --env point --total-steps 4096 --num-envs 16 --variants fpdrl K7 \
+        --extra "--batch-size 64 --d-model 16 --num-layers 1 --learning-starts 512"  # CPU smoke
+
+Extra flags (`--extra "..."`) go to every run. Results: OUT_DIR/<variant>/ run dirs,
+OUT_DIR/ablations.png, OUT_DIR/ablations.md (the table), OUT_DIR/ablations.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# name: flags that make the variant (everything else identical)
+VARIANTS: dict[str, list[str]] = {
+    "fpdrl": ["--actor", "flow", "--critic", "quantile"],  # N = 32, K = 4
+    "flow-mean": ["--actor", "flow", "--critic", "mean"],
+    "gaussian-quantile": ["--actor", "gaussian", "--critic", "quantile"],
+    "sac": ["--actor", "gaussian", "--critic", "mean"],
+    "N16": ["--actor", "flow", "--critic", "quantile", "--num-quantiles", "16"],
+    "N64": ["--actor", "flow", "--critic", "quantile", "--num-quantiles", "64"],
+    "K7": ["--actor", "flow", "--critic", "quantile", "--flow-steps", "7"],
+    "K10": ["--actor", "flow", "--critic", "quantile", "--flow-steps", "10"],
+}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="halfcheetah")
+    p.add_argument("--total-steps", type=int, required=True)
+    p.add_argument("--num-envs", type=int, default=None)
+    p.add_argument("--num-seeds", type=int, default=3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-every", type=int, default=None, help="default: total / 20")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--extra", default="", help="flags passed to every run")
+    p.add_argument("--out-dir", type=Path, default=Path("ablations"))
+    p.add_argument("--timeout-s", type=float, default=None, help="per variant")
+    a = p.parse_args()
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    eval_every = a.eval_every or max(a.total_steps // 20, 1)
+    rows = []
+    for name in a.variants:
+        run_dir = a.out_dir / name
+        cmd = [
+            sys.executable, str(ROOT / "run.py"), "--env", a.env, *VARIANTS[name],
+            "--total-steps", str(a.total_steps), "--seed", str(a.seed),
+            "--num-seeds", str(a.num_seeds), "--eval-every", str(eval_every),
+            "--checkpoint-every", "0", "--no-checkpoint-buffer", "--run-dir", str(run_dir),
+            *(["--num-envs", str(a.num_envs)] if a.num_envs else []), *shlex.split(a.extra),
+        ]  # fmt: skip
+        t = time.perf_counter()
+        try:
+            r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout_s)
+            rc, err = r.returncode, r.stderr
+        except subprocess.TimeoutExpired:
+            rc, err = -1, "timed out"
+        row = {"variant": name, "rc": rc, "wall_s": time.perf_counter() - t, "cmd": cmd}
+        if rc:
+            row["error"] = err.strip().splitlines()[-1] if err.strip() else f"exit {rc}"
+        rows.append(row)
+        print(json.dumps({k: v for k, v in row.items() if k != "cmd"}), flush=True)
+    (a.out_dir / "ablations.json").write_text(json.dumps(rows, indent=1))
+
+    from fpdrl_mjx import plot, report
+
+    done = [a.out_dir / r["variant"] for r in rows if r["rc"] == 0]
+    if not done:
+        print("no variant finished", file=sys.stderr)
+        return 1
+    plot.plot_runs(done, a.out_dir / "ablations.png")
+    table = report.markdown_table(report.collect(done))
+    (a.out_dir / "ablations.md").write_text(table)
+    print(f"\n{a.env}, {a.total_steps} env steps, seeds {a.seed}..{a.seed + a.num_seeds - 1}")
+    for r in rows:
+        status = "ok" if r["rc"] == 0 else r["error"]
+        print(f"{r['variant']:20} {r['wall_s']:>7.0f} s  {status}")
+    print()
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
