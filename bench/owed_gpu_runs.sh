@@ -6,7 +6,7 @@ set -u
 source bench/gpu_prelude.sh
 case "${1:-1}" in
   1)  # issue 2: ~5 min of FP-DRL on ant at 2048 envs, then its metrics and plot
-      timeout 480 python run.py --env ant --num-envs 2048 --max-minutes 5 --eval-every 3145728 \
+      timeout 480 python run.py --env ant --num-envs 2048 --max-minutes "${MINUTES:-5}" --eval-every 3145728 \
         --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/ant 2>&1 | grep -v -iE "warn|warp" | tail -40
       cp /tmp/ant/metrics.jsonl /tmp/ant/config.json /tmp/ant/curves.png "$OUT"/
       # issue 10: where one env step's time goes (stages and kernels), ant at both sizes
@@ -19,4 +19,13 @@ case "${1:-1}" in
   3)  # issue 4: whole-loop throughput, ours vs Brax SAC at equal batch / UTD / widths
       timeout 560 python bench/throughput.py --env ant --num-envs 2048 --out "$OUT"/throughput.json 2>&1 \
         | grep -v -iE "warn|warp" | tail -14 ;;
+  4)  # issue 4: eval return against wall-clock, ours vs Brax PPO vs Brax SAC, 3 x 3 minutes
+      timeout 590 python bench/learning.py --env ant --minutes 3 --out-dir "$OUT"/learn 2>&1 \
+        | grep -v -iE "warn|warp" | tail -12 ;;
+  5)  # issues 7 and 6: 3 seeds vmapped vs 3 sequential runs; cost of --deterministic
+      timeout 590 python bench/seeds.py --env ant --num-envs 2048 --total-steps 524288 \
+        --out "$OUT"/seeds.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
+  6)  # issue 9: the ablations on halfcheetah (several calls' worth: pass a subset of variants)
+      timeout 590 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
+        --variants ${VARIANTS:-fpdrl sac} --out-dir "$OUT"/abl 2>&1 | grep -v -iE "warn|warp" | tail -20 ;;
 esac

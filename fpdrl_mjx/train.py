@@ -192,7 +192,9 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
         + (f"resumed at step {start} | " if resuming else "")
         + f"run dir {run_dir}"
     )
-    wall0 = time.perf_counter() - (_last_wall_time(run_dir, start) if resuming else 0.0)
+    # wall_time_s counts from the start of init/restore + compile (what a user waits for, and
+    # how Brax's progress times count); a resumed run continues its clock.
+    wall0 = t0 - (_last_wall_time(run_dir, start) if resuming else 0.0)
     next_eval = next_multiple(cfg.eval_every, start)
     next_ckpt = next_multiple(cfg.checkpoint_every, start)
     env_steps = start

@@ -51,11 +51,16 @@ RADIUS = 0.15  # a sample "covers" an optimum when it lies within RADIUS of it
 # of the samples went through a non-invertible (folding) Euler step, the logged entropy was
 # 1.8-2.5 nats above a histogram estimate of the samples' entropy, and the split between the
 # two modes drifted during training: over 11 runs (these settings, target entropy 0, critic
-# lr 1e-3) 3 ended with < 30% at one optimum. With logdet, seeds 0-4 ended at 46-53% per
-# optimum, <= 0.7% of the samples folded at any step, and the logged entropy matched a
-# histogram estimate to 0.05 nats.
+# lr 1e-3) 3 ended with < 30% at one optimum. With logdet, <= 0.7% of the samples folded at
+# any step, and the logged entropy matched a histogram estimate to 0.05 nats.
+#
+# target_entropy = -0.5 (not the preset's -|A| = -1): the pull towards an even split is
+# alpha * log-ratio of the two masses, weak once alpha is small. With -1, seeds 0-4 ended at
+# 46-53% per optimum under one random stream and 2 of 5 drifted (84/1%, 30/69%) under another
+# (per-env and per-row keys, 2026-12-14); with -0.5 all five (0-4) ended at 44-55% per optimum.
 DEMO_OVERRIDES: dict[str, Any] = dict(
     gamma=0.0,
+    target_entropy=-0.5,
     total_steps=96_000,
     d_model=16,
     num_layers=1,

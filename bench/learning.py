@@ -1,0 +1,167 @@
+"""Eval return against wall-clock for a fixed time budget: ours vs Brax PPO vs Brax SAC.
+
+Each trainer runs in its own process for `--minutes` (compile included: that is what a user
+waits for; clocks start before init and compile, after imports), logging (wall seconds, env
+steps, eval return) as it goes; one still running at the budget is stopped and keeps its log.
+One PNG with the three curves, a JSON of all points, and a table of the best return reached by
+2, 5, 8 and 10 minutes.
+
+    python bench/learning.py --env ant --minutes 8 --out-dir $OUT/learn
+    python bench/learning.py --env inverted_pendulum --minutes 1 --ours-flags "--preset smoke" \
+        --ppo-envs 16 --sac-envs 8 --out-dir /tmp/learn   # CPU smoke
+
+Brax settings: PPO as Brax's own ant defaults (its training colab: 4096 envs, batch 2048,
+32 minibatches, 4 updates per batch, unroll 5, discount 0.97, reward scaling 10, entropy 1e-2);
+SAC as the colab's MJX SAC setting (128 envs, batch 512, 64 updates per step, lr 6e-4, discount
+0.997, replay 2^20). Ours: `python run.py --env ENV` with its preset, plus `--ours-flags`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+
+
+def child_brax(algo: str, a: argparse.Namespace) -> None:
+    """Run a Brax trainer, printing one POINT json line per evaluation."""
+    import functools
+
+    sys.path.insert(0, str(HERE))
+    import brax_compat  # noqa: F401
+    from brax import envs as benvs
+
+    env = benvs.get_environment(a.env, backend="mjx")
+    t0 = time.perf_counter()
+
+    def progress(step: int, metrics: dict) -> None:
+        ret = metrics.get("eval/episode_reward")
+        point = {"wall_s": time.perf_counter() - t0, "env_steps": int(step),
+                 "eval_return": None if ret is None else float(ret)}  # fmt: skip
+        print("POINT " + json.dumps(point), flush=True)
+
+    if algo == "brax_ppo":
+        from brax.training.agents.ppo import train as ppo
+
+        ppo.train(
+            environment=env, num_timesteps=a.ppo_steps, num_evals=a.evals, reward_scaling=10,
+            episode_length=1000, normalize_observations=True, action_repeat=1, unroll_length=5,
+            num_minibatches=32, num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
+            entropy_cost=1e-2, num_envs=a.ppo_envs, batch_size=min(2048, a.ppo_envs * 8),
+            seed=a.seed, progress_fn=progress,
+        )  # fmt: skip
+    else:
+        from brax.training.agents.sac import train as sac
+
+        sac.train(
+            environment=env, num_timesteps=a.sac_steps, num_evals=a.evals, reward_scaling=10,
+            episode_length=1000, normalize_observations=True, action_repeat=1,
+            discounting=0.997, learning_rate=6e-4, num_envs=a.sac_envs, batch_size=512,
+            grad_updates_per_step=64, max_devices_per_host=1, max_replay_size=2**20,
+            min_replay_size=8192, seed=a.seed, progress_fn=functools.partial(progress),
+        )  # fmt: skip
+
+
+def run_ours(a: argparse.Namespace) -> list[dict]:
+    run_dir = a.out_dir / "ours"
+    cmd = [sys.executable, str(ROOT / "run.py"), "--env", a.env, "--seed", str(a.seed),
+           "--max-minutes", str(a.minutes), "--run-dir", str(run_dir), "--checkpoint-every", "0",
+           "--no-checkpoint-buffer", *shlex.split(a.ours_flags)]  # fmt: skip
+    try:  # --max-minutes stops training; the final eval and plot follow, so allow a margin
+        subprocess.run(cmd, capture_output=True, text=True, timeout=60 * a.minutes + 600)
+    except subprocess.TimeoutExpired:
+        pass
+    path = run_dir / "metrics.jsonl"
+    recs = (
+        [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
+    )
+    # wall_time_s counts from the start of init + compile, like Brax's clock from train() on.
+    return [
+        {"wall_s": r["wall_time_s"], "env_steps": r["env_steps"], "eval_return": r["eval_return"]}
+        for r in recs
+        if r.get("eval_return") is not None
+    ]
+
+
+def run_brax(algo: str, a: argparse.Namespace) -> list[dict]:
+    cmd = [sys.executable, __file__, "--child", algo, *sys.argv[1:]]
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=60 * a.minutes).stdout
+    except subprocess.TimeoutExpired as e:  # the budget is up: keep what it logged
+        out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+    return [json.loads(ln[6:]) for ln in out.splitlines() if ln.startswith("POINT ")]
+
+
+def return_by(points: list[dict], minutes: float) -> float | None:
+    done = [p["eval_return"] for p in points if p["wall_s"] <= 60 * minutes and p["eval_return"]]
+    return max(done) if done else None
+
+
+def plot(curves: dict[str, list[dict]], out: Path, env: str) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for name, pts in curves.items():
+        pts = [p for p in pts if p["eval_return"] is not None]
+        if pts:
+            ax.plot([p["wall_s"] / 60 for p in pts], [p["eval_return"] for p in pts], "o-",
+                    label=name)  # fmt: skip
+    ax.set_xlabel("wall-clock minutes (compile included)")
+    ax.set_ylabel("eval return")
+    ax.set_title(env)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="ant")
+    p.add_argument("--minutes", type=float, default=8.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trainers", nargs="+", default=["ours", "brax_ppo", "brax_sac"])
+    p.add_argument("--ours-flags", default="--eval-every 2097152")
+    p.add_argument("--ppo-envs", type=int, default=4096)
+    p.add_argument("--ppo-steps", type=int, default=100_000_000)
+    p.add_argument("--sac-envs", type=int, default=128)
+    p.add_argument("--sac-steps", type=int, default=20_000_000)
+    p.add_argument("--evals", type=int, default=40, help="Brax evaluations over its steps")
+    p.add_argument("--out-dir", type=Path, default=Path("learning"))
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = p.parse_args()
+    if a.child:
+        child_brax(a.child, a)
+        return 0
+    a.out_dir.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    curves = {}
+    for name in a.trainers:
+        t = time.perf_counter()
+        curves[name] = run_ours(a) if name == "ours" else run_brax(name, a)
+        print(f"{name}: {len(curves[name])} points in {time.perf_counter() - t:.0f} s", flush=True)
+    args = {**vars(a), "out_dir": str(a.out_dir)}
+    (a.out_dir / "learning.json").write_text(json.dumps({"args": args, "curves": curves}, indent=1))
+    plot(curves, a.out_dir / "learning.png", a.env)
+    marks = [m for m in (2, 5, 8, 10) if m <= a.minutes + 1e-9] or [a.minutes]
+    print(f"\n{a.env}: best eval return reached by each wall-clock mark (minutes)")
+    print(f"{'trainer':10} " + " ".join(f"{m:>8g}" for m in marks))
+    for name, pts in curves.items():
+        cells = [return_by(pts, m) for m in marks]
+        print(f"{name:10} " + " ".join("       -" if c is None else f"{c:>8.0f}" for c in cells))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""`--num-seeds 3` in one program vs three sequential runs, and the cost of `--deterministic`.
+
+Same env, envs per seed, steps and flags for every run; each run is a `run.py` process, timed
+from start to exit (imports, compile, training, final eval). Prints the wall-clock ratio of the
+three sequential runs to the one vmapped run, and of a `--deterministic` run to a plain one
+(whole-loop env-steps/s, medians over chunks after the first).
+
+    python bench/seeds.py --env ant --num-envs 2048 --total-steps 1048576 --out $OUT/seeds.json
+    python bench/seeds.py --env point --num-envs 16 --total-steps 4096 \
+        --extra "--batch-size 64 --d-model 16 --num-layers 1 --learning-starts 512"  # CPU smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run(a: argparse.Namespace, tmp: Path, name: str, *flags: str) -> dict:
+    run_dir = tmp / name
+    cmd = [sys.executable, str(ROOT / "run.py"), "--env", a.env, "--num-envs", str(a.num_envs),
+           "--total-steps", str(a.total_steps), "--eval-episodes", "0", "--checkpoint-every", "0",
+           "--no-checkpoint-buffer", "--run-dir", str(run_dir), *flags,
+           *shlex.split(a.extra)]  # fmt: skip
+    t = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if r.returncode:
+        return {
+            "run": name,
+            "error": r.stderr.strip().splitlines()[-1:] or [f"exit {r.returncode}"],
+        }
+    recs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    sps = [x["env_steps_per_s"] for x in recs[1:]] or [x["env_steps_per_s"] for x in recs]
+    return {"run": name, "wall_s": wall, "env_steps_per_s": statistics.median(sps)}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="ant")
+    p.add_argument("--num-envs", type=int, default=2048)
+    p.add_argument("--total-steps", type=int, default=1_048_576)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--extra", default="", help="flags passed to every run")
+    p.add_argument("--out", type=Path, default=Path("seeds.json"))
+    a = p.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        rows.append(run(a, Path(tmp), "vmapped", "--num-seeds", str(a.seeds)))
+        for s in range(a.seeds):
+            rows.append(run(a, Path(tmp), f"seed{s}", "--seed", str(s)))
+        rows.append(run(a, Path(tmp), "deterministic", "--seed", "0", "--deterministic"))
+        for r in rows:
+            print(json.dumps(r), flush=True)
+    a.out.write_text(json.dumps({"args": {**vars(a), "out": str(a.out)}, "rows": rows}, indent=1))
+    ok = {r["run"]: r for r in rows if "error" not in r}
+    seq = [ok.get(f"seed{s}") for s in range(a.seeds)]
+    print(f"\n{a.env}, {a.num_envs} envs per seed, {a.total_steps} steps per seed")
+    if "vmapped" in ok and all(seq):
+        seq_wall = sum(r["wall_s"] for r in seq)
+        vm = ok["vmapped"]["wall_s"]
+        print(f"{a.seeds} seeds vmapped: {vm:.0f} s; sequential: {seq_wall:.0f} s; "
+              f"sequential / vmapped = {seq_wall / vm:.2f}")  # fmt: skip
+    if "deterministic" in ok and "seed0" in ok:
+        d, b = ok["deterministic"]["env_steps_per_s"], ok["seed0"]["env_steps_per_s"]
+        print(f"--deterministic: {d:,.0f} env-steps/s vs {b:,.0f} plain ({d / b:.2f}x)")
+    for r in rows:
+        if "error" in r:
+            print(f"{r['run']}: ERROR {r['error']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
