@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -28,8 +29,6 @@ def _cfg(tmp: Path, name: str, **kw):
 
 
 def _learner(state) -> list[np.ndarray]:
-    import jax
-
     return [np.asarray(x) for x in jax.tree.leaves(state.learner)]
 
 
@@ -40,8 +39,6 @@ def _max_diff(a, b) -> float:
 
 def _replicas_identical(state) -> bool:
     """Every replicated leaf holds bit-identical copies on all of its devices."""
-    import jax
-
     for leaf in jax.tree.leaves((state.learner, state.obs_norm)):
         shards = [np.asarray(s.data) for s in leaf.addressable_shards]
         if len(shards) > 1 and not all(np.array_equal(shards[0], s) for s in shards[1:]):
@@ -50,8 +47,6 @@ def _replicas_identical(state) -> bool:
 
 
 def _child(tmp: Path) -> dict:
-    import jax
-
     from fpdrl_mjx import train
 
     assert len(jax.devices()) == 4, jax.devices()
@@ -78,10 +73,10 @@ def _child(tmp: Path) -> dict:
     out["resume_devices"] = len(resumed.state.buffer.data.obs.sharding.device_set)
     out["resume_param_max_diff"] = _max_diff(resumed.state, four.state)
 
-    # Seeds and devices together: 2 seeds on 4 devices equal 2 seeds on 1.
-    s1 = train.train(_cfg(tmp, "s1", num_devices=1, num_seeds=2), quiet=True)
+    # Seeds and devices together: of 2 seeds on 4 devices, seed 0 is the single-seed run.
     s4 = train.train(_cfg(tmp, "s4", num_devices=4, num_seeds=2), quiet=True)
-    out["seeds_param_max_diff"] = _max_diff(s1.state, s4.state)
+    first = jax.tree.map(lambda x: np.asarray(x)[0], s4.state)
+    out["seeds_param_max_diff"] = _max_diff(first, four.state)
     out["seeds_differ"] = not np.allclose(
         np.asarray(jax.tree.leaves(s4.state.learner.actor)[0])[0],
         np.asarray(jax.tree.leaves(s4.state.learner.actor)[0])[1],
@@ -100,7 +95,9 @@ def measured(tmp_path_factory) -> dict:
         [sys.executable, __file__, str(tmp)], env=env, capture_output=True, text=True, timeout=900
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    return json.loads((tmp / "result.json").read_text())
+    result = json.loads((tmp / "result.json").read_text())
+    print({k: v for k, v in result.items() if k != "metrics"})  # shown with pytest -s
+    return result
 
 
 def test_four_devices_match_one(measured):
