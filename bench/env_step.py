@@ -18,7 +18,8 @@ import time
 VARIANTS = {
     # name: (extra XLA flags, stepping path)
     "brax": ("", "brax"),
-    "ours": ("", "ours"),
+    "ours": ("", "ours"),  # our envs: Brax's conversions once per env step (fused substeps)
+    "ours-unfused": ("", "ours-unfused"),  # our envs with Brax's per-substep conversions
     "brax-nocmdbuf": ("--xla_gpu_enable_command_buffer=", "brax"),
     "brax-graphs0": ("--xla_gpu_graph_level=0", "brax"),
     "mjx-direct": ("", "mjx"),
@@ -32,10 +33,10 @@ def child(env_name: str, n: int, path: str, steps: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    if path == "ours":
+    if path in ("ours", "ours-unfused"):
         import envs
 
-        venv = envs.make(env_name)
+        venv = envs.make(env_name, fused_substeps=path == "ours")
         state = jax.jit(lambda k: venv.reset(k, n))(jax.random.PRNGKey(0))
         step = venv.step
         act_size = venv.action_size

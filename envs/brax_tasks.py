@@ -26,14 +26,47 @@ BRAX_NAMES: dict[str, str] = {
 DEFAULT_EPISODE_LENGTH: dict[str, int] = {name: 1000 for name in BRAX_NAMES}
 
 
+def fused_pipeline_step(brax_env: Any) -> Any:
+    """Brax's MJX `pipeline_step` with its conversions done once per env step, not per substep.
+
+    Brax's MJX pipeline step runs `mjx.step` and then derives its own fields (q, qd, link
+    transforms x, link velocities xd, contacts in Brax's format) after every one of the
+    `n_frames` physics substeps, though no substep reads them: `mjx.step` works on the MJX data
+    alone, and the task reads them once, after the last. This runs `n_frames - 1` plain
+    `mjx.step`s and then Brax's own `pipeline.step` for the last substep, so the result is the
+    same state, computed with Brax's code, without the `n_frames - 1` unused conversions.
+    """
+    from brax.mjx import pipeline as mjx_pipeline
+    from mujoco import mjx
+
+    sys_, n_frames = brax_env.sys, int(brax_env._n_frames)
+
+    def step(pipeline_state: Any, action: jax.Array) -> Any:
+        data = pipeline_state.replace(ctrl=action)
+        if n_frames > 1:
+            data = jax.lax.scan(lambda d, _: (mjx.step(sys_, d), None), data, None, n_frames - 1)[0]
+        return mjx_pipeline.step(sys_, data, action)
+
+    return step
+
+
 class BraxVecEnv:
     """N copies of one Brax MJX task, reset and stepped with jax.vmap.
 
     Brax's own wrappers are deliberately not used: its AutoResetWrapper overwrites the
     final observation of an episode, which an off-policy learner needs for bootstrapping.
+    With `fused_substeps` (default), Brax's per-substep conversions are done once per env step
+    (`fused_pipeline_step`); the observations and rewards are Brax's.
     """
 
-    def __init__(self, name: str, *, episode_length: int | None = None, **brax_kwargs: Any) -> None:
+    def __init__(
+        self,
+        name: str,
+        *,
+        episode_length: int | None = None,
+        fused_substeps: bool = True,
+        **brax_kwargs: Any,
+    ) -> None:
         if name not in BRAX_NAMES:
             raise ValueError(f"unknown brax task {name!r}; valid: {', '.join(BRAX_NAMES)}")
         self.name = name
@@ -43,6 +76,9 @@ class BraxVecEnv:
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
         self.brax_env = brax_envs.get_environment(BRAX_NAMES[name], backend="mjx", **brax_kwargs)
+        if fused_substeps:  # the task's step() calls self.pipeline_step: replace it on the instance
+            self.brax_env.pipeline_step = fused_pipeline_step(self.brax_env)
+        self.fused_substeps = fused_substeps
         self.action_size = int(self.brax_env.action_size)
 
     @functools.cached_property

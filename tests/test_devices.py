@@ -90,6 +90,9 @@ def measured(tmp_path_factory) -> dict:
     env = dict(os.environ)
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     env["JAX_PLATFORMS"] = "cpu"
+    # The 4-device program recurs (the run to checkpoint): compile it once.
+    env["JAX_COMPILATION_CACHE_DIR"] = str(tmp / "jax-cache")
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(HERE.parent), env.get("PYTHONPATH", "")])
     r = subprocess.run(
         [sys.executable, __file__, str(tmp)], env=env, capture_output=True, text=True, timeout=900

@@ -314,3 +314,24 @@ def test_point_truncates_and_scans():
     _, (trunc, lengths) = jax.lax.scan(body, s0, None, length=7)
     np.testing.assert_array_equal(trunc[:, 0], [0, 0, 1, 0, 0, 1, 0])
     np.testing.assert_array_equal(lengths[:, 1], [0, 0, 3, 0, 0, 3, 0])
+
+
+@pytest.mark.parametrize("name", ["inverted_pendulum"])
+def test_fused_substeps_give_brax_pipeline_results(name):
+    # Brax's conversions once per env step instead of after each of n_frames substeps: the same
+    # trajectory as Brax's own pipeline (checked by hand for 30 steps of 4 envs: ant
+    # bit-identical, hopper within 1e-6; the pendulum is the cheapest to compile here).
+    fused = envs.make(name, fused_substeps=True)
+    plain = envs.make(name, fused_substeps=False)
+    assert fused.brax_env._n_frames > 1
+
+    def roll(env):
+        def body(s, k):
+            s = env.step(s, jax.random.uniform(k, (2, env.action_size), minval=-1, maxval=1))
+            return s, (s.next_obs, s.reward, s.terminated)
+
+        s0 = env.reset(jax.random.PRNGKey(0), 2)
+        return jax.lax.scan(body, s0, jax.random.split(jax.random.PRNGKey(1), 12))[1]
+
+    for a, b in zip(jax.jit(lambda: roll(fused))(), jax.jit(lambda: roll(plain))(), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
