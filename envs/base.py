@@ -19,6 +19,13 @@ def env_keys(key: jax.Array, env_id: jax.Array) -> jax.Array:
     return jax.vmap(jax.random.fold_in, (None, 0))(key, env_id)
 
 
+def episode_keys(key: jax.Array, env_id: jax.Array, episode: jax.Array) -> jax.Array:
+    """[N] keys for the start of episode `episode[i]` of env `env_id[i]`: a function of the two
+    indices alone, so an initial state is the same whenever (and wherever) it is drawn."""
+    per_env = env_keys(key, env_id)
+    return jax.vmap(jax.random.fold_in)(per_env, episode)
+
+
 @flax.struct.dataclass
 class EnvState:
     """State of N environments stepped in lockstep; see field comments for semantics."""
@@ -35,7 +42,11 @@ class EnvState:
     done_return: jax.Array  # [N] f32 return of the episode that just ended (0 elsewhere)
     done_length: jax.Array  # [N] i32 length of the episode that just ended (0 elsewhere)
     env_id: jax.Array  # [N] i32 global index of each env (its randomness derives from it)
-    key: jax.Array  # single PRNG key for auto-reset randomness, shared by all envs
+    episode: jax.Array  # [N] i32 index of each env's current episode (0 = the first)
+    next_physics: Any  # [N] pre-drawn initial state of each env's next episode (the reset pool)
+    next_obs_start: jax.Array  # [N, obs_dim] its observation
+    next_fresh: jax.Array  # [N] bool: that pre-drawn state is not yet used
+    key: jax.Array  # constant PRNG key: episode k of env i starts from episode_keys(key, i, k)
 
 
 @runtime_checkable
@@ -74,17 +85,26 @@ def select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
 
 
 def reset_batch(reset_fn: ResetFn, key: jax.Array, num_envs: int) -> EnvState:
-    """The EnvState of `num_envs` fresh envs with global indices 0..num_envs-1."""
-    key, sub = jax.random.split(key)
+    """The EnvState of `num_envs` fresh envs with global indices 0..num_envs-1: episode 0's
+    initial states, and episode 1's drawn in advance (the reset pool)."""
     env_id = jnp.arange(num_envs, dtype=jnp.int32)
-    physics, obs = reset_fn(env_keys(sub, env_id))
-    return initial_state(physics, obs, key, env_id)
+    zeros = jnp.zeros((num_envs,), jnp.int32)
+    physics, obs = reset_fn(episode_keys(key, env_id, zeros))
+    pool = reset_fn(episode_keys(key, env_id, zeros + 1))
+    return initial_state(physics, obs, key, env_id, pool)
 
 
 def initial_state(
-    physics: Any, obs: jax.Array, key: jax.Array, env_id: jax.Array | None = None
+    physics: Any,
+    obs: jax.Array,
+    key: jax.Array,
+    env_id: jax.Array | None = None,
+    pool: tuple[Any, jax.Array] | None = None,
 ) -> EnvState:
-    """Wraps a freshly reset batch into an EnvState with step-compatible dtypes."""
+    """Wraps a freshly reset batch into an EnvState with step-compatible dtypes.
+
+    `pool` is (physics, obs) of each env's next initial state; without it the pool starts as
+    used up (the first env to finish draws a fresh one)."""
     n = obs.shape[0]
     obs = jnp.asarray(obs, jnp.float32)
     zf = jnp.zeros((n,), jnp.float32)
@@ -103,6 +123,10 @@ def initial_state(
         done_return=zf,
         done_length=zi,
         env_id=jnp.arange(n, dtype=jnp.int32) if env_id is None else env_id.astype(jnp.int32),
+        episode=zi,
+        next_physics=physics if pool is None else pool[0],
+        next_obs_start=obs if pool is None else jnp.asarray(pool[1], jnp.float32),
+        next_fresh=zb if pool is None else jnp.ones((n,), jnp.bool_),
         key=key,
     )
 
@@ -121,8 +145,14 @@ def finish_step(
 
     `physics/obs/reward/terminated` are the raw post-step values, `finite` is [N] bool
     (False where the simulation blew up). The pre-reset observation survives as next_obs.
+
+    Auto-reset from a pool: each env holds its next episode's initial state, drawn in advance.
+    A finished env takes it; the pool is redrawn (one batched reset, for the used entries) only
+    when an env finishes whose entry is already used, so a batched reset runs once per "wave"
+    of finishing envs instead of at every step on which any env finishes. Every episode still
+    starts from its own fresh draw: episode k of env i from episode_keys(key, i, k), whenever
+    it is drawn.
     """
-    key, reset_key = jax.random.split(state.key)
     nan = ~finite
     obs = jnp.asarray(obs, jnp.float32)
     # jnp.where does not propagate NaN from the unselected branch, so zeroing is safe.
@@ -137,14 +167,29 @@ def finish_step(
     done_return = jnp.where(ended, episode_return, 0.0).astype(jnp.float32)
     done_length = jnp.where(ended, step_count, 0).astype(jnp.int32)
 
-    def with_reset() -> tuple[Any, jax.Array]:
-        fresh_physics, fresh_obs = reset_fn(env_keys(reset_key, state.env_id))
-        fresh_obs = jnp.asarray(fresh_obs, jnp.float32)
-        return select(done, fresh_physics, physics), jnp.where(done[:, None], fresh_obs, next_obs)
+    pool = (state.next_physics, state.next_obs_start, state.next_fresh)
 
-    # Skip the batched reset on steps where nothing finished (most of them). Under an
-    # outer vmap this becomes a select and both branches run, which is still correct.
-    physics, obs_now = jax.lax.cond(jnp.any(done), with_reset, lambda: (physics, next_obs))
+    def redraw() -> tuple[Any, jax.Array, jax.Array]:
+        used = ~state.next_fresh
+        drawn_physics, drawn_obs = reset_fn(
+            episode_keys(state.key, state.env_id, state.episode + 1)
+        )
+        drawn_obs = jnp.asarray(drawn_obs, jnp.float32)
+        return (
+            select(used, drawn_physics, state.next_physics),
+            jnp.where(used[:, None], drawn_obs, state.next_obs_start),
+            jnp.ones_like(state.next_fresh),
+        )
+
+    # Redraw only when a finishing env would find its entry used (rare), take entries only
+    # when some env finished. Under an outer vmap the conds become selects: still correct.
+    pool = jax.lax.cond(jnp.any(done & ~state.next_fresh), redraw, lambda: pool)
+    pool_physics, pool_obs, fresh = pool
+
+    def take() -> tuple[Any, jax.Array]:
+        return select(done, pool_physics, physics), jnp.where(done[:, None], pool_obs, next_obs)
+
+    physics, obs_now = jax.lax.cond(jnp.any(done), take, lambda: (physics, next_obs))
 
     return EnvState(
         physics=physics,
@@ -159,7 +204,11 @@ def finish_step(
         done_return=done_return,
         done_length=done_length,
         env_id=state.env_id,
-        key=key,
+        episode=state.episode + done.astype(jnp.int32),
+        next_physics=pool_physics,
+        next_obs_start=pool_obs,
+        next_fresh=fresh & ~done,
+        key=state.key,
     )
 
 

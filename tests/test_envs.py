@@ -242,14 +242,15 @@ def test_nan_env_is_reset_and_isolated(pendulum):
 
     others = np.array([0, 2, 3])
     for field in EnvState.__dataclass_fields__:
-        if field in ("physics", "key"):
+        if field == "key":
             continue
-        a, b = getattr(bad_out, field), getattr(clean_out, field)
-        np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others], field)
-    for a, b in zip(
-        jax.tree.leaves(bad_out.physics), jax.tree.leaves(clean_out.physics), strict=True
-    ):
-        np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others])
+        pairs = zip(
+            jax.tree.leaves(getattr(bad_out, field)),
+            jax.tree.leaves(getattr(clean_out, field)),
+            strict=True,
+        )
+        for a, b in pairs:
+            np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others], field)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -335,3 +336,30 @@ def test_fused_substeps_give_brax_pipeline_results(name):
 
     for a, b in zip(jax.jit(lambda: roll(fused))(), jax.jit(lambda: roll(plain))(), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+
+def test_reset_pool_starts_every_episode_from_its_own_draw():
+    # Episode k of env i starts from the draw keyed by (i, k), whenever the pool drew it; no
+    # two episodes share a start. Envs 0-1 truncate every 3 steps, the others are pushed out
+    # of the radius at other times, so the pool is used and redrawn at different steps.
+    from envs.base import episode_keys
+    from envs.toy import PointMass
+
+    env = PointMass(episode_length=3, radius=1.6)
+    n = 4
+    state = jax.jit(env.reset, static_argnums=1)(jax.random.PRNGKey(3), n)
+    step = jax.jit(env.step)
+    push = jnp.array([[0, 0], [0, 0], [20.0, 0], [0, -20.0]], jnp.float32)
+    starts = {(i, 0): np.asarray(state.obs[i]) for i in range(n)}
+    for _ in range(14):
+        state = step(state, push)
+        for i in np.flatnonzero(np.asarray(state.terminated | state.truncated)):
+            k = int(state.episode[i])
+            want, _ = env._reset_physics(
+                episode_keys(state.key, state.env_id[i : i + 1], state.episode[i : i + 1])
+            )
+            np.testing.assert_allclose(np.asarray(state.obs[i]), np.asarray(want[0]), atol=1e-7)
+            starts[(int(i), k)] = np.asarray(state.obs[i])
+    assert max(k for _, k in starts) >= 4  # several episodes per env, some pool redraws
+    flat = np.stack(list(starts.values()))
+    assert len(np.unique(flat.round(6), axis=0)) == len(flat)  # every start distinct
