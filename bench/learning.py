@@ -33,8 +33,6 @@ ROOT = HERE.parent
 
 def child_brax(algo: str, a: argparse.Namespace) -> None:
     """Run a Brax trainer, printing one POINT json line per evaluation."""
-    import functools
-
     sys.path.insert(0, str(HERE))
     import brax_compat  # noqa: F401
     from brax import envs as benvs
@@ -66,7 +64,7 @@ def child_brax(algo: str, a: argparse.Namespace) -> None:
             episode_length=1000, normalize_observations=True, action_repeat=1,
             discounting=0.997, learning_rate=6e-4, num_envs=a.sac_envs, batch_size=512,
             grad_updates_per_step=64, max_devices_per_host=1, max_replay_size=2**20,
-            min_replay_size=8192, seed=a.seed, progress_fn=functools.partial(progress),
+            min_replay_size=8192, seed=a.seed, progress_fn=progress,
         )  # fmt: skip
 
 

@@ -95,16 +95,10 @@ def reset_batch(reset_fn: ResetFn, key: jax.Array, num_envs: int) -> EnvState:
 
 
 def initial_state(
-    physics: Any,
-    obs: jax.Array,
-    key: jax.Array,
-    env_id: jax.Array | None = None,
-    pool: tuple[Any, jax.Array] | None = None,
+    physics: Any, obs: jax.Array, key: jax.Array, env_id: jax.Array, pool: tuple[Any, jax.Array]
 ) -> EnvState:
-    """Wraps a freshly reset batch into an EnvState with step-compatible dtypes.
-
-    `pool` is (physics, obs) of each env's next initial state; without it the pool starts as
-    used up (the first env to finish draws a fresh one)."""
+    """Wraps a freshly reset batch into an EnvState with step-compatible dtypes; `pool` is
+    (physics, obs) of each env's next initial state."""
     n = obs.shape[0]
     obs = jnp.asarray(obs, jnp.float32)
     zf = jnp.zeros((n,), jnp.float32)
@@ -122,11 +116,11 @@ def initial_state(
         episode_return=zf,
         done_return=zf,
         done_length=zi,
-        env_id=jnp.arange(n, dtype=jnp.int32) if env_id is None else env_id.astype(jnp.int32),
+        env_id=env_id.astype(jnp.int32),
         episode=zi,
-        next_physics=physics if pool is None else pool[0],
-        next_obs_start=obs if pool is None else jnp.asarray(pool[1], jnp.float32),
-        next_fresh=zb if pool is None else jnp.ones((n,), jnp.bool_),
+        next_physics=pool[0],
+        next_obs_start=jnp.asarray(pool[1], jnp.float32),
+        next_fresh=jnp.ones((n,), jnp.bool_),
         key=key,
     )
 

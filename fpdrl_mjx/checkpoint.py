@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from fpdrl_mjx import __version__
-from fpdrl_mjx.types import TrainState
+from fpdrl_mjx.types import TrainState, path_name
 
 CHECKPOINT_DIR = "checkpoints"
 # Orbax's in-progress suffix (orbax.checkpoint._src.path.atomicity_types.TMP_DIR_SUFFIX).
@@ -37,13 +37,6 @@ def _one_line(e: BaseException, limit: int = 240) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _key_str(k: Any) -> str:
-    for attr in ("name", "key", "idx"):  # GetAttrKey, DictKey / FlattenedIndexKey, SequenceKey
-        if hasattr(k, attr):
-            return str(getattr(k, attr))
-    return str(k)
-
-
 def _flat_shapes(tree: Any) -> dict[str, tuple[tuple[int, ...], str]]:
     """'a.b.0' -> (shape, dtype name) for every leaf; works on arrays, ShapeDtypeStructs and on
     Orbax's metadata tree (nested dicts/lists of ArrayMetadata, with None for empty nodes)."""
@@ -54,7 +47,7 @@ def _flat_shapes(tree: Any) -> dict[str, tuple[tuple[int, ...], str]]:
         return tuple(leaf.shape), str(leaf.dtype)
 
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {".".join(_key_str(k) for k in path): describe(leaf) for path, leaf in flat}
+    return {path_name(path): describe(leaf) for path, leaf in flat}
 
 
 def _describe_mismatch(saved: dict, wanted: dict) -> str | None:
@@ -102,7 +95,7 @@ def _pack(tree: Any) -> dict[str, Any]:
     """Flat {'a.b.0': leaf} of the non-empty leaves: Orbax cannot write zero-size arrays, and MJX
     data has some (e.g. `act` of a model without activations)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {".".join(_key_str(k) for k in path): leaf for path, leaf in flat if not _is_empty(leaf)}
+    return {path_name(path): leaf for path, leaf in flat if not _is_empty(leaf)}
 
 
 def _is_empty(leaf: Any) -> bool:
@@ -114,7 +107,7 @@ def _unpack(flat: dict[str, Any], abstract: Any) -> Any:
     paths, treedef = jax.tree_util.tree_flatten_with_path(abstract)
     leaves = []
     for path, spec in paths:
-        name = ".".join(_key_str(k) for k in path)
+        name = path_name(path)
         leaves.append(
             jax.device_put(jnp.zeros(spec.shape, spec.dtype), spec.sharding)
             if _is_empty(spec)

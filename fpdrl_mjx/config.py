@@ -185,6 +185,18 @@ class Config:
         return cls(**d)
 
 
+def ablated_settings(config: dict[str, Any]) -> list[str]:
+    """['N=16', 'K=7', ...]: the ablated settings of a saved config that differ from the
+    defaults (quantiles for a quantile critic, flow steps for a flow actor); used as labels."""
+    out = []
+    n, k = config.get("num_quantiles"), config.get("flow_steps")
+    if config.get("critic") == "quantile" and n not in (None, Config.num_quantiles):
+        out.append(f"N={n}")
+    if config.get("actor") == "flow" and k not in (None, Config.flow_steps):
+        out.append(f"K={k}")
+    return out
+
+
 RUN_CONTROL = (
     "max_minutes",
     "restore",

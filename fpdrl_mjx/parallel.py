@@ -19,6 +19,8 @@ from typing import Any
 import jax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from fpdrl_mjx.types import path_name
+
 AXIS = "devices"
 
 # Leaves split over the devices: every leaf under these TrainState fields has the env axis
@@ -46,16 +48,6 @@ def make_mesh(num_devices: int) -> Mesh:
     return Mesh(devices[:num_devices], (AXIS,))
 
 
-def _path_name(path: tuple[Any, ...]) -> str:
-    parts = []
-    for k in path:
-        for attr in ("name", "key", "idx"):
-            if hasattr(k, attr):
-                parts.append(str(getattr(k, attr)))
-                break
-    return ".".join(parts)
-
-
 def is_split(name: str) -> bool:
     if any(name == e or name.startswith(e + ".") for e in _REPLICATED_EXCEPTIONS):
         return False
@@ -71,7 +63,7 @@ def state_specs(abstract_state: Any, num_envs: int, seed_axis: bool) -> Any:
     env_axis = 1 if seed_axis else 0
 
     def spec(path: tuple[Any, ...], leaf: Any) -> PartitionSpec:
-        name = _path_name(path)
+        name = path_name(path)
         if not is_split(name):
             return PartitionSpec()
         if leaf.ndim <= env_axis or leaf.shape[env_axis] != num_envs:

@@ -26,7 +26,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from fpdrl_mjx.config import Config
+from fpdrl_mjx.config import ablated_settings
 from fpdrl_mjx.logger import METRICS_JSONL, read_metrics
 
 CONFIG_JSON = "config.json"
@@ -76,14 +76,8 @@ def run_label(config: dict[str, Any], dir_name: str, label_key: str | None = Non
     if config.get("env") is not None:
         parts.append(str(config["env"]))
     if config.get("actor") is not None and config.get("critic") is not None:
-        label = f"{config['actor']}+{config['critic']}"
         # Ablated settings that differ from the defaults keep ablation runs apart.
-        n, k = config.get("num_quantiles"), config.get("flow_steps")
-        if config["critic"] == "quantile" and n not in (None, Config.num_quantiles):
-            label += f" N={n}"
-        if config["actor"] == "flow" and k not in (None, Config.flow_steps):
-            label += f" K={k}"
-        parts.append(label)
+        parts.append(" ".join([f"{config['actor']}+{config['critic']}", *ablated_settings(config)]))
     return " ".join(parts) or dir_name
 
 

@@ -60,18 +60,10 @@ def algorithm_name(actor: str, critic: str) -> str:
 def variant_name(config: dict[str, Any]) -> str:
     """The algorithm name plus the ablated settings that differ from the defaults:
     'FP-DRL (N=16)', 'FP-DRL (K=7)', so that ablation runs are not pooled together."""
-    from fpdrl_mjx.config import Config
+    from fpdrl_mjx.config import ablated_settings
 
     name = algorithm_name(config["actor"], config["critic"])
-    extra = []
-    if config["critic"] == "quantile" and config.get("num_quantiles", Config.num_quantiles) != (
-        Config.num_quantiles
-    ):
-        extra.append(f"N={config['num_quantiles']}")
-    if config["actor"] == "flow" and config.get("flow_steps", Config.flow_steps) != (
-        Config.flow_steps
-    ):
-        extra.append(f"K={config['flow_steps']}")
+    extra = ablated_settings(config)
     return f"{name} ({', '.join(extra)})" if extra else name
 
 

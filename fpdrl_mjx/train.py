@@ -65,7 +65,9 @@ def make_env(cfg: Config) -> Any:
 
 def check(cfg: Config) -> None:
     visible = len(jax.devices())
-    n = parallel.resolve_num_devices(cfg.num_devices) if (cfg.num_devices or 0) <= visible else 1
+    requested = cfg.num_devices
+    # An impossible count is refused by validate itself; check the rest against 1 device then.
+    n = visible if requested is None else (requested if 1 <= requested <= visible else 1)
     validate(cfg, envs.names(), num_devices=n, visible_devices=visible)
 
 

@@ -10,6 +10,19 @@ import jax
 Params = Any
 
 
+def path_name(path: tuple[Any, ...]) -> str:
+    """'a.b.0' for a pytree key path (GetAttrKey, DictKey / FlattenedIndexKey, SequenceKey)."""
+    parts = []
+    for k in path:
+        for attr in ("name", "key", "idx"):
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+        else:
+            parts.append(str(k))
+    return ".".join(parts)
+
+
 @flax.struct.dataclass
 class Transition:
     """One step of experience; leading axes are [num_envs] in the rollout, [B] in a batch."""
