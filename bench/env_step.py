@@ -23,6 +23,7 @@ VARIANTS = {
     "brax-nocmdbuf": ("--xla_gpu_enable_command_buffer=", "brax"),
     "brax-graphs0": ("--xla_gpu_graph_level=0", "brax"),
     "mjx-direct": ("", "mjx"),
+    "warp": ("", "warp"),  # our envs on MJX's Warp implementation (needs warp-lang)
 }
 
 
@@ -33,10 +34,13 @@ def child(env_name: str, n: int, path: str, steps: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    if path in ("ours", "ours-unfused"):
+    if path in ("ours", "ours-unfused", "warp"):
         import envs
 
-        venv = envs.make(env_name, fused_substeps=path == "ours")
+        if path == "warp":
+            venv = envs.make(env_name, physics="warp", worlds=n)
+        else:
+            venv = envs.make(env_name, fused_substeps=path == "ours")
         state = jax.jit(lambda k: venv.reset(k, n))(jax.random.PRNGKey(0))
         step = venv.step
         act_size = venv.action_size

@@ -28,4 +28,13 @@ case "${1:-1}" in
   6)  # issue 9: the ablations on halfcheetah (several calls' worth: pass a subset of variants)
       timeout 590 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
         --variants ${VARIANTS:-fpdrl sac} --out-dir "$OUT"/abl 2>&1 | grep -v -iE "warn|warp" | tail -20 ;;
+  7)  # issue 10: MJX's Warp implementation (carry .wp1/.wp2/.wp3 over three warm calls first,
+      # see bench/fetch_warp.sh): raw stepping against ours on JAX, then a short training run
+      source bench/warp_unpack.sh || exit 1
+      timeout 300 python bench/env_step.py --envs ant humanoid --sizes 2048 8192 \
+        --variants warp --steps 100 --out "$OUT"/env_step_warp.json 2>&1 | grep -v -iE "warn" | tail -8
+      timeout 240 python run.py --env ant --num-envs 2048 --physics warp --max-minutes "${MINUTES:-2}" \
+        --eval-every 3145728 --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/antw 2>&1 \
+        | grep -v -iE "warn" | tail -20
+      cp /tmp/antw/metrics.jsonl "$OUT"/metrics_warp.jsonl ;;
 esac

@@ -25,10 +25,27 @@ def names() -> tuple[str, ...]:
     return _BRAX_TASKS + _TOY_TASKS
 
 
+def resolve_physics(name: str, physics: str, platform: str) -> str:
+    """The MJX implementation a run of task `name` uses: 'auto' is 'warp' on a GPU where the
+    warp-lang package is installed, else 'jax'; the toy tasks are pure JAX ('jax')."""
+    if physics not in ("auto", "jax", "warp"):
+        raise ValueError(f"unknown physics {physics!r}; valid: auto, jax, warp")
+    if name not in _BRAX_TASKS:
+        if physics == "warp":
+            raise ValueError(f"physics 'warp' is for the MuJoCo tasks; {name!r} is pure JAX")
+        return "jax"
+    if physics != "auto":
+        return physics
+    from envs.warp_pipeline import warp_installed
+
+    return "warp" if platform == "gpu" and warp_installed() else "jax"
+
+
 def make(name: str, *, episode_length: int = 1000, **kwargs: Any) -> VecEnv:
     """Builds the named batched env.
 
-    kwargs go to the task: Brax tasks forward them to `brax.envs.get_environment`,
+    kwargs go to the task: Brax tasks take `physics` ('jax' or 'warp') and `worlds` (warp: the
+    most envs one call steps) and forward the rest to `brax.envs.get_environment`,
     `multimodal` takes `action_dim` (its episodes are always 1 step, so episode_length is
     ignored), `point` takes `dt`, `damping`, `radius`.
     """
@@ -47,4 +64,4 @@ def make(name: str, *, episode_length: int = 1000, **kwargs: Any) -> VecEnv:
     raise ValueError(f"unknown env {name!r}; valid: {', '.join(names())}")
 
 
-__all__ = ["EnvState", "VecEnv", "make", "names"]
+__all__ = ["EnvState", "VecEnv", "make", "names", "resolve_physics"]

@@ -22,6 +22,9 @@ BRAX_NAMES: dict[str, str] = {
     "walker2d": "walker2d",
 }
 
+# MJX implementations a task can run on.
+PHYSICS: tuple[str, ...] = ("jax", "warp")
+
 # Per-task time limits; all 1000 today but kept per task so one can change independently.
 DEFAULT_EPISODE_LENGTH: dict[str, int] = {name: 1000 for name in BRAX_NAMES}
 
@@ -57,6 +60,10 @@ class BraxVecEnv:
     final observation of an episode, which an off-policy learner needs for bootstrapping.
     With `fused_substeps` (default), Brax's per-substep conversions are done once per env step
     (`fused_pipeline_step`); the observations and rewards are Brax's.
+
+    `physics` picks MJX's implementation: "jax" (Brax's own pipeline) or "warp" (MuJoCo Warp
+    kernels, `envs.warp_pipeline`; needs the `warp-lang` package and `worlds`, the most envs
+    one call steps, which sizes Warp's shared contact buffer).
     """
 
     def __init__(
@@ -65,6 +72,8 @@ class BraxVecEnv:
         *,
         episode_length: int | None = None,
         fused_substeps: bool = True,
+        physics: str = "jax",
+        worlds: int | None = None,
         **brax_kwargs: Any,
     ) -> None:
         if name not in BRAX_NAMES:
@@ -75,9 +84,24 @@ class BraxVecEnv:
         )
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        if physics not in PHYSICS:
+            raise ValueError(f"unknown physics {physics!r}; valid: {', '.join(PHYSICS)}")
         self.brax_env = brax_envs.get_environment(BRAX_NAMES[name], backend="mjx", **brax_kwargs)
-        if fused_substeps:  # the task's step() calls self.pipeline_step: replace it on the instance
+        # The task's reset()/step() call self.pipeline_init/pipeline_step: replace them on the
+        # instance.
+        if physics == "warp":
+            from envs.warp_pipeline import WarpPipeline, warp_installed
+
+            if not warp_installed():
+                raise ValueError("physics 'warp' needs warp-lang: pip install -e '.[warp]'")
+            if worlds is None:
+                raise ValueError("physics 'warp' needs worlds (the most envs one call steps)")
+            pipeline = WarpPipeline(self.brax_env, worlds)
+            self.brax_env.pipeline_init = pipeline.init
+            self.brax_env.pipeline_step = pipeline.step
+        elif fused_substeps:
             self.brax_env.pipeline_step = fused_pipeline_step(self.brax_env)
+        self.physics = physics
         self.fused_substeps = fused_substeps
         self.action_size = int(self.brax_env.action_size)
 
@@ -91,7 +115,10 @@ class BraxVecEnv:
         return int(self._single_spec.obs.shape[-1])
 
     def __repr__(self) -> str:
-        return f"BraxVecEnv({self.name!r}, episode_length={self.episode_length})"
+        return (
+            f"BraxVecEnv({self.name!r}, episode_length={self.episode_length}, "
+            f"physics={self.physics!r})"
+        )
 
     def _reset_physics(self, keys: jax.Array) -> tuple[brax_envs.State, jax.Array]:
         bstate = strong(jax.vmap(self.brax_env.reset)(keys), self._single_spec)

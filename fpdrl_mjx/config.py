@@ -36,6 +36,10 @@ class Config:
     """Policy: 'flow' (FP-DRL's flow-matching policy) or 'gaussian' (tanh-Gaussian, as SAC)."""
     critic: Literal["quantile", "mean"] = "quantile"
     """Critic: 'quantile' (distributional, N quantiles) or 'mean' (scalar twin Q, as SAC)."""
+    physics: Literal["auto", "jax", "warp"] = "auto"
+    """MJX implementation that steps the MuJoCo tasks: 'jax' (MJX's JAX code, Brax's pipeline),
+    'warp' (MuJoCo Warp kernels; needs warp-lang: pip install -e '.[warp]'), or 'auto': warp
+    on a GPU where warp-lang is installed, else jax. config.json records the one used."""
     seed: int = 0
     """Random seed: networks, env resets, exploration and minibatches all derive from it."""
     num_seeds: int = 1
@@ -179,6 +183,7 @@ class Config:
         if unknown:
             raise ConfigError(f"saved config has unknown fields {unknown}")
         d = dict(d)
+        d.setdefault("physics", "jax")  # saved before the choice existed: MJX's JAX code ran
         for k in ("critic_hidden", "actor_hidden"):
             if k in d and d[k] is not None:
                 d[k] = tuple(d[k])
@@ -209,8 +214,8 @@ RUN_CONTROL = (
 
 # Fields a resumed run may not change: they set the shapes of the saved state or the task.
 FIXED_ON_RESTORE = (
-    "env", "actor", "critic", "seed", "num_seeds", "num_envs", "episode_length", "buffer_size",
-    "flow_steps",
+    "env", "physics", "actor", "critic", "seed", "num_seeds", "num_envs", "episode_length",
+    "buffer_size", "flow_steps",
     "d_model", "num_layers", "num_heads", "num_quantiles", "critic_hidden", "actor_hidden",
     "normalize_obs", "max_grad_norm",
 )  # fmt: skip

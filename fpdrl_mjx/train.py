@@ -59,8 +59,24 @@ def peak_memory_gb() -> float | None:
     return None if peak is None else peak / 2**30
 
 
+def resolved(cfg: Config) -> Config:
+    """cfg with 'auto' choices made for this machine (what config.json records)."""
+    try:
+        physics = envs.resolve_physics(cfg.env, cfg.physics, jax.default_backend())
+    except ValueError as e:
+        raise ConfigError(f"--physics: {e}") from None
+    return dataclasses.replace(cfg, physics=physics)
+
+
 def make_env(cfg: Config) -> Any:
-    return envs.make(cfg.env, episode_length=cfg.episode_length)
+    physics = envs.resolve_physics(cfg.env, cfg.physics, jax.default_backend())
+    if physics == "jax":
+        return envs.make(cfg.env, episode_length=cfg.episode_length)
+    # Warp sizes its shared contact buffer for the most envs one call steps: a device's share
+    # of the training envs, or the eval envs, times the seeds vmapped together.
+    per_device = cfg.num_envs // parallel.resolve_num_devices(cfg.num_devices)
+    worlds = max(per_device, cfg.eval_episodes, 1) * cfg.num_seeds
+    return envs.make(cfg.env, episode_length=cfg.episode_length, physics=physics, worlds=worlds)
 
 
 def check(cfg: Config) -> None:
@@ -69,6 +85,12 @@ def check(cfg: Config) -> None:
     # An impossible count is refused by validate itself; check the rest against 1 device then.
     n = visible if requested is None else (requested if 1 <= requested <= visible else 1)
     validate(cfg, envs.names(), num_devices=n, visible_devices=visible)
+    physics = resolved(cfg).physics
+    if physics == "warp":
+        from envs.warp_pipeline import warp_installed
+
+        if not warp_installed():
+            raise ConfigError("--physics: warp needs warp-lang (pip install -e '.[warp]')")
 
 
 def seeds(cfg: Config) -> list[int]:
@@ -137,6 +159,7 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     signal would: used by the resume tests.
     """
     check(cfg)
+    cfg = resolved(cfg)
     resuming = cfg.restore is not None
     primary = jax.process_index() == 0  # of several hosts, one logs; all take part in the rest
     quiet = quiet or not primary
@@ -189,7 +212,8 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     progress = Progress(total, start_steps=start, enabled=not quiet)
     progress.compile_done(compile_s)
     say(
-        f"{cfg.env}: obs {env.obs_size}, act {env.action_size} | {cfg.actor} actor + {cfg.critic} "
+        f"{cfg.env} ({cfg.physics} physics): obs {env.obs_size}, act {env.action_size} | "
+        f"{cfg.actor} actor + {cfg.critic} "
         f"critic | {cfg.num_envs} envs x {cfg.iters_per_chunk()} steps a chunk | "
         + (f"resumed at step {start} | " if resuming else "")
         + f"run dir {run_dir}"
@@ -238,9 +262,11 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
                 stopping = stop.signal is not None or chunks_done == stop_after_chunks
                 due = last or (next_eval is not None and env_steps >= next_eval)
                 if due and cfg.eval_episodes > 0:
+                    t_eval = time.perf_counter()
                     evs = run_eval(cfg, eval_fn, state, eval_key(cfg, env_steps))
+                    eval_s = time.perf_counter() - t_eval  # paid between chunks, not in dt
                     for record, ev in zip(records, evs, strict=True):
-                        record.update(ev)
+                        record.update(ev, eval_time_s=eval_s)
                     result.last_eval = evs[0] if cfg.num_seeds == 1 else mean_of(evs)
                     next_eval = next_multiple(cfg.eval_every, env_steps)
                 for record in records:
@@ -342,14 +368,15 @@ def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
     With the run's own episode count and seed it reproduces the eval logged at that step.
     """
     check(cfg)
+    cfg = resolved(cfg)
     run_dir = Path(cfg.restore)
-    env = make_env(cfg)
+    episodes = cfg.episodes or cfg.eval_episodes or 10
+    eval_cfg = dataclasses.replace(cfg, eval_episodes=episodes)
+    env = make_env(eval_cfg)
     programs = loop.build(cfg, env)
     with Checkpointer(run_dir, keep=cfg.keep_checkpoints, create=False) as ckpt:
         state = ckpt.restore(abstract_state(programs, init_key(cfg)), cfg.checkpoint_step)
     steps = int(np.max(state.env_steps))
-    episodes = cfg.episodes or cfg.eval_episodes or 10
-    eval_cfg = dataclasses.replace(cfg, eval_episodes=episodes)
     eval_fn = make_eval_fn(eval_cfg, env, programs)
     returns, lengths = jax.device_get(
         eval_fn(state.learner.actor, state.obs_norm, eval_key(cfg, steps))

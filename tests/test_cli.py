@@ -150,6 +150,7 @@ def test_restore_of_a_dir_without_checkpoints(tmp_path, capsys):
 RESTORE_ERRORS = {
     "shape-flag": (["--num-envs", "8"], "--num-envs", "cannot change on --restore"),
     "network-flag": (["--d-model", "32"], "--d-model", "cannot change on --restore"),
+    "physics-flag": (["--physics", "warp"], "--physics", "cannot change on --restore"),
     "video-without-eval-only": (["--video", "out.mp4"], "--video", "--eval-only"),
     "video-not-mp4": (["--eval-only", "--video", "out.avi"], "--video", ".mp4"),
 }
@@ -200,6 +201,9 @@ def test_config_round_trips_through_json():
     assert Config.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(ConfigError, match="unknown fields"):
         Config.from_dict({**cfg.to_dict(), "no_such_flag": 1})
+    # Configs saved before --physics existed ran MJX's JAX code.
+    old = {k: v for k, v in cfg.to_dict().items() if k != "physics"}
+    assert Config.from_dict(old).physics == "jax"
 
 
 def test_deterministic_sets_the_xla_flag_once(monkeypatch):

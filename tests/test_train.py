@@ -181,7 +181,9 @@ def test_run_dir_outputs(run_a):
     cfg, _ = run_a
     d = Path(cfg.run_dir)
     saved = json.loads((d / "config.json").read_text())
-    assert saved["version"] == __version__ and Config.from_dict(saved) == cfg
+    # config.json records the physics that ran ('auto' resolved: the toy task is pure JAX).
+    assert saved["version"] == __version__ and saved["physics"] == "jax"
+    assert Config.from_dict(saved) == dataclasses.replace(cfg, physics="jax")
     recs = read_metrics(d)
     assert [r["env_steps"] for r in recs] == [CHUNK * i for i in range(1, 7)]
     with open(d / "metrics.csv", newline="") as f:
@@ -343,7 +345,7 @@ def test_sigterm_saves_exits_0_and_a_resume_without_the_buffer_refills_it(
 
     cfg = Config.from_dict(json.loads((run / "config.json").read_text()))
     assert cfg == pcfg("run", total_steps=1000 * CHUNK, eval_every=0, checkpoint_every=0,
-                       checkpoint_buffer=False)  # fmt: skip
+                       checkpoint_buffer=False, physics="jax")  # fmt: skip
     env = envs.make(cfg.env, episode_length=cfg.episode_length)
     abstract = jax.eval_shape(loop.build(cfg, env).init, jax.random.PRNGKey(0))
     with Checkpointer(run, create=False) as ckpt:

@@ -1,0 +1,101 @@
+"""MJX's Warp implementation (--physics warp), on the CPU: physics against MuJoCo's C code, and
+the env inside the compiled training loop (auto-reset, one trace, per-env state only).
+
+Warp compiles its kernels for the CPU on first use (~20 s, cached in ~/.cache/warp)."""
+
+import dataclasses
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs.warp_pipeline import WARP_KEEPS, task_model, warp_installed
+from fpdrl_mjx import loop
+from fpdrl_mjx.config import Config
+
+pytestmark = pytest.mark.skipif(not warp_installed(), reason="warp-lang is not installed")
+
+N = 4
+
+
+def c_step(mj_model, qpos, qvel, ctrl, n_frames):
+    """One env step of MuJoCo's C code: n_frames mj_step with the control held."""
+    d = mujoco.MjData(mj_model)
+    d.qpos[:], d.qvel[:], d.ctrl[:] = qpos, qvel, ctrl
+    for _ in range(n_frames):
+        mujoco.mj_step(mj_model, d)
+    return d.qpos.copy(), d.qvel.copy()
+
+
+def test_ant_steps_like_mujoco_c():
+    """Two env steps of ant (free joint, foot contacts) from Brax's reset distribution: Warp's
+    state equals that of MuJoCo's C code on the same model to float32 rounding."""
+    env = envs.make("ant", physics="warp", worlds=N)
+    reset = jax.jit(lambda k: env.reset(k, N))
+    step = jax.jit(env.step)
+    state = reset(jax.random.PRNGKey(0))
+    ref = envs.make("ant")  # the JAX-physics env: same Brax task code, same reset draws
+    np.testing.assert_allclose(
+        state.obs, jax.jit(lambda k: ref.reset(k, N))(jax.random.PRNGKey(0)).obs, atol=1e-6
+    )
+    brax_env = env.brax_env
+    c_model = task_model(brax_env.sys, keep=WARP_KEEPS)  # the model Warp simulates
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (2, N, env.action_size), minval=-1.0)
+    for a in actions:
+        ps = state.physics.pipeline_state
+        qpos, qvel = np.asarray(ps.qpos), np.asarray(ps.qvel)
+        state = step(state, a)
+        new = state.physics.pipeline_state
+        for i in range(N):
+            want_q, want_v = c_step(
+                c_model, qpos[i], qvel[i], np.asarray(new.ctrl[i]), brax_env._n_frames
+            )
+            np.testing.assert_allclose(new.qpos[i], want_q, atol=1e-5)
+            np.testing.assert_allclose(new.qvel[i], want_v, atol=1e-3)
+    # Only per-env arrays are carried: Warp's shared contact buffer is rebuilt at every step.
+    for leaf in jax.tree.leaves(state.physics):
+        assert leaf.shape[0] == N
+    assert np.isfinite(np.asarray(state.obs)).all()
+
+
+def test_warp_env_in_the_training_loop():
+    """Short episodes through the auto-reset pool, learning on, 2 chunks: one trace, the carry's
+    types stable, finite metrics and episodes that end and restart."""
+    cfg = dataclasses.replace(
+        Config(),
+        env="inverted_pendulum", physics="warp", num_envs=N, batch_size=32, buffer_size=1024,
+        learning_starts=32, updates_per_step=1, log_every=32, total_steps=256,
+        episode_length=10, d_model=16, num_layers=1, num_heads=2, num_quantiles=8,
+        critic_hidden=(32, 32), actor_hidden=(32,), eval_episodes=2,
+    )  # fmt: skip
+    from fpdrl_mjx.train import make_env
+
+    env = make_env(cfg)
+    assert env.physics == "warp"
+    progs = loop.build(cfg, env)
+    state = progs.init(jax.random.PRNGKey(0))
+    spec = lambda s: jax.tree.map(lambda x: (x.shape, x.dtype, x.weak_type), s)  # noqa: E731
+    spec0 = spec(state)
+    for _ in range(2):
+        state, metrics = progs.train_chunk(state)
+    assert spec(state) == spec0
+    assert progs.trace_counts["train_chunk"] == 1
+    m = jax.device_get(metrics)
+    assert m["finite"] == 1.0
+    for k in ("critic_loss", "actor_loss", "q_mean"):
+        assert np.isfinite(m[k]), k
+    assert int(np.min(state.env.episode)) >= 1  # every env finished an episode and restarted
+
+
+def test_physics_choice():
+    assert envs.resolve_physics("point", "auto", "gpu") == "jax"
+    assert envs.resolve_physics("ant", "auto", "cpu") == "jax"
+    assert envs.resolve_physics("ant", "auto", "gpu") == "warp"
+    assert envs.resolve_physics("ant", "jax", "gpu") == "jax"
+    assert envs.resolve_physics("ant", "warp", "cpu") == "warp"
+    with pytest.raises(ValueError, match="pure JAX"):
+        envs.resolve_physics("point", "warp", "cpu")
+    with pytest.raises(ValueError, match="needs worlds"):
+        envs.make("inverted_pendulum", physics="warp")
