@@ -10,7 +10,7 @@ case "${1:-1}" in
         --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/ant 2>&1 | grep -v -iE "warn|warp" | tail -40
       cp /tmp/ant/metrics.jsonl /tmp/ant/config.json /tmp/ant/curves.png "$OUT"/
       # issue 10: where one env step's time goes (stages and kernels), ant at both sizes
-      timeout 150 python bench/profile_step.py --envs ant --sizes 2048 8192 --reps 10 \
+      timeout 150 python bench/profile_step.py --envs ant --sizes ${PROFILE_SIZES:-2048 8192} --reps 5 \
         --trace-steps 3 --out "$OUT"/profile.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
   2)  # issues 4 and 10: raw MJX stepping, variant by variant
       timeout 560 python bench/env_step.py --envs ant humanoid --sizes 2048 8192 \
@@ -29,11 +29,14 @@ case "${1:-1}" in
       timeout 590 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
         --variants ${VARIANTS:-fpdrl sac} --out-dir "$OUT"/abl 2>&1 | grep -v -iE "warn|warp" | tail -20 ;;
   7)  # issue 10: MJX's Warp implementation (carry .wp1/.wp2/.wp3 over three warm calls first,
-      # see bench/fetch_warp.sh): raw stepping against ours on JAX, then a short training run
+      # see bench/fetch_warp.sh): raw stepping, ours on JAX vs ours on Warp in the same call,
+      # then a short FP-DRL training run on Warp
       source bench/warp_unpack.sh || exit 1
-      timeout 300 python bench/env_step.py --envs ant humanoid --sizes 2048 8192 \
-        --variants warp --steps 100 --out "$OUT"/env_step_warp.json 2>&1 | grep -v -iE "warn" | tail -8
-      timeout 240 python run.py --env ant --num-envs 2048 --physics warp --max-minutes "${MINUTES:-2}" \
+      timeout 240 python bench/env_step.py --envs ant --sizes 2048 8192 --variants ours warp \
+        --steps 20 --out "$OUT"/env_step_warp.json 2>&1 | grep -v -iE "warn" | tail -6
+      timeout 90 python bench/env_step.py --envs humanoid --sizes 8192 --variants warp \
+        --steps 20 --out "$OUT"/env_step_warp_humanoid.json 2>&1 | grep -v -iE "warn" | tail -3
+      timeout 200 python run.py --env ant --num-envs 2048 --physics warp --max-minutes "${MINUTES:-2}" \
         --eval-every 3145728 --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/antw 2>&1 \
         | grep -v -iE "warn" | tail -20
       cp /tmp/antw/metrics.jsonl "$OUT"/metrics_warp.jsonl ;;

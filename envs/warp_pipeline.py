@@ -9,10 +9,10 @@ Batching. MuJoCo Warp steps all worlds in one kernel launch per stage. Under `ja
 turns the vmapped call into one call over all worlds, so the per-env Brax code stays as it is.
 Most of Warp's data is per world, but its contact buffer is one array shared by all worlds
 (`naconmax` entries, filled by every world's collision pass) with a few counters. Such fields
-are scratch, rewritten from zero at every step, so they are not carried in the env state: each
-call takes them from a template (a constant, hence not batched inside vmap), and drops them
-from its result. The state then holds per-world arrays only, which the auto-reset, the device
-sharding and the checkpoints treat like any other batched leaf.
+are scratch, rewritten from zero at every step, so they are not carried in the env state:
+each call builds them afresh (inside vmap they are unbatched: one buffer for all worlds) and
+drops them from its result. The state then holds per-world arrays only, which the auto-reset,
+the device sharding and the checkpoints treat like any other batched leaf.
 
 `worlds` is the most worlds one call steps (envs per device times seeds); the contact buffer
 is MuJoCo Warp's own per-world default times that. Warp prints an overflow warning if a
@@ -25,6 +25,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def warp_installed() -> bool:
@@ -112,15 +113,26 @@ class WarpPipeline:
         self.nconmax = int(mjwp_io._default_nconmax(mj_model))
         self.worlds = int(worlds)
         self.template = mjx.make_data(mj_model, impl="warp", naconmax=self.nconmax * self.worlds)
-        self.scratch = tuple(
-            name
-            for name, batched in warp_types._BATCH_DIM["Data"].items()
-            if not batched and isinstance(getattr(self.template._impl, name, None), jax.Array)
-        )
+        # Shared scratch fields, as (shape, fill value, dtype) where the template's array is one
+        # value throughout (the contact buffer: zeros, -1 addresses), else the array itself:
+        # built inside the traced step, a buffer of naconmax contacts is not a baked constant.
+        self.scratch: dict[str, Any] = {}
+        for name, batched in warp_types._BATCH_DIM["Data"].items():
+            value = getattr(self.template._impl, name, None)
+            if batched or not isinstance(value, jax.Array):
+                continue
+            host = np.asarray(value)
+            uniform = host.size == 0 or bool((host == host.flat[0]).all())
+            fill = host.flat[0] if host.size else 0
+            self.scratch[name] = (host.shape, fill, host.dtype) if uniform else value
+        self.template = self._without_scratch(self.template)  # per-world fields of one world
         self._quats = _quaternion_slices(mj_model)
 
     def _with_scratch(self, data: Any) -> Any:
-        fields = {name: getattr(self.template._impl, name) for name in self.scratch}
+        fields = {
+            name: jnp.full(*spec) if isinstance(spec, tuple) else spec
+            for name, spec in self.scratch.items()
+        }
         return data.replace(_impl=data._impl.replace(**fields))
 
     def _without_scratch(self, data: Any) -> Any:
@@ -160,7 +172,7 @@ class WarpPipeline:
         for lo, hi in self._quats:
             quat = q[lo:hi]
             q = q.at[lo:hi].set(quat / jnp.linalg.norm(quat))
-        data = self.template.replace(qpos=q, qvel=qd)
+        data = self._with_scratch(self.template).replace(qpos=q, qvel=qd)
         if act is not None:
             data = data.replace(act=act)
         if ctrl is not None:

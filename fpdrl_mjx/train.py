@@ -21,7 +21,7 @@ from fpdrl_mjx.config import Config, ConfigError, validate
 from fpdrl_mjx.logger import MetricsWriter, Progress, log_line
 
 # Metrics that measure time, not learning: they differ between otherwise identical runs.
-TIMING_KEYS = ("wall_time_s", "env_steps_per_s", "updates_per_s")
+TIMING_KEYS = ("wall_time_s", "env_steps_per_s", "updates_per_s", "eval_time_s")
 
 
 class Diverged(RuntimeError):
