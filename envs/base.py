@@ -12,6 +12,25 @@ import jax.numpy as jnp
 # A batched reset: per-env keys [N, 2] -> (physics, obs) of N fresh envs.
 ResetFn = Callable[[jax.Array], tuple[Any, jax.Array]]
 
+# Name of the vmap axis over independent seeds (the trainer's --num-seeds vmaps its programs
+# over it). The auto-reset's branch decisions are taken over all seeds at once (see `anywhere`).
+SEED_AXIS = "seeds"
+
+
+def anywhere(flag: jax.Array) -> jax.Array:
+    """jnp.any(flag), taken over every seed where a vmap over SEED_AXIS is in effect.
+
+    A lax.cond whose predicate is batched by an outer vmap runs both branches and selects; one
+    that is the same for all seeds stays a branch. That is cheaper, and MJX's Warp calls (a
+    custom_vmap) can be batched inside a cond only in the second form. A branch taken for all
+    seeds when one needs it is still exact here: the branches' results are selected per env.
+    """
+    flag = jnp.any(flag)
+    try:
+        return jax.lax.psum(flag.astype(jnp.int32), SEED_AXIS) > 0
+    except NameError:  # no vmap over seeds around this call
+        return flag
+
 
 def env_keys(key: jax.Array, env_id: jax.Array) -> jax.Array:
     """[N] keys, env i's drawn from `key` and its global index alone: the same randomness
@@ -176,14 +195,14 @@ def finish_step(
         )
 
     # Redraw only when a finishing env would find its entry used (rare), take entries only
-    # when some env finished. Under an outer vmap the conds become selects: still correct.
-    pool = jax.lax.cond(jnp.any(done & ~state.next_fresh), redraw, lambda: pool)
+    # when some env finished (of any seed: see `anywhere`).
+    pool = jax.lax.cond(anywhere(done & ~state.next_fresh), redraw, lambda: pool)
     pool_physics, pool_obs, fresh = pool
 
     def take() -> tuple[Any, jax.Array]:
         return select(done, pool_physics, physics), jnp.where(done[:, None], pool_obs, next_obs)
 
-    physics, obs_now = jax.lax.cond(jnp.any(done), take, lambda: (physics, next_obs))
+    physics, obs_now = jax.lax.cond(anywhere(done), take, lambda: (physics, next_obs))
 
     return EnvState(
         physics=physics,

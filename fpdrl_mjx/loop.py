@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, PartitionSpec
 
-from envs.base import env_keys
+from envs.base import SEED_AXIS, env_keys
 from fpdrl_mjx import buffer as replay
 from fpdrl_mjx import losses, normalizer, parallel
 from fpdrl_mjx.config import Config
@@ -336,7 +336,7 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     # Several seeds: the same programs vmapped over a leading seed axis of the whole state
     # (inside each device). Devices: train_chunk's body runs per device on its env block.
     seed_axis = cfg.num_seeds > 1
-    over_seeds = jax.vmap if seed_axis else (lambda f: f)
+    over_seeds = (lambda f: jax.vmap(f, axis_name=SEED_AXIS)) if seed_axis else (lambda f: f)
     key_shape = jax.ShapeDtypeStruct((cfg.num_seeds, 2) if seed_axis else (2,), jnp.uint32)
     specs = parallel.state_specs(
         jax.eval_shape(over_seeds(_untraced(init, trace_counts, "init")), key_shape),

@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 import envs
+from envs.base import SEED_AXIS
 from fpdrl_mjx import __version__, evaluate, loop, parallel
 from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.config import Config, ConfigError, validate
@@ -122,7 +123,7 @@ def per_seed(cfg: Config, tree: dict[str, Any]) -> list[dict[str, Any]]:
 
 def make_eval_fn(cfg: Config, env: Any, programs: loop.Programs) -> Any:
     fn = evaluate.make_evaluate(env, max(cfg.eval_episodes, 1), eval_policy(cfg, programs))
-    return fn if cfg.num_seeds == 1 else jax.jit(jax.vmap(fn))
+    return fn if cfg.num_seeds == 1 else jax.jit(jax.vmap(fn, axis_name=SEED_AXIS))
 
 
 def next_multiple(every: int, after: int) -> int | None:

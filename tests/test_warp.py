@@ -61,21 +61,22 @@ def test_ant_steps_like_mujoco_c():
 
 
 def test_warp_env_in_the_training_loop():
-    """Short episodes through the auto-reset pool, learning on, 2 chunks: one trace, the carry's
-    types stable, finite metrics and episodes that end and restart."""
+    """Two seeds (vmapped), short episodes through the auto-reset pool, learning on, 2 chunks:
+    one trace, the carry's types stable, finite metrics, episodes that end and restart. (Warp's
+    calls batch inside the auto-reset's conds only if their predicates hold for all seeds.)"""
     cfg = dataclasses.replace(
         Config(),
         env="inverted_pendulum", physics="warp", num_envs=N, batch_size=32, buffer_size=1024,
         learning_starts=32, updates_per_step=1, log_every=32, total_steps=256,
         episode_length=10, d_model=16, num_layers=1, num_heads=2, num_quantiles=8,
-        critic_hidden=(32, 32), actor_hidden=(32,), eval_episodes=2,
+        critic_hidden=(32, 32), actor_hidden=(32,), eval_episodes=2, num_seeds=2,
     )  # fmt: skip
-    from fpdrl_mjx.train import make_env
+    from fpdrl_mjx.train import init_key, make_env
 
     env = make_env(cfg)
     assert env.physics == "warp"
     progs = loop.build(cfg, env)
-    state = progs.init(jax.random.PRNGKey(0))
+    state = progs.init(init_key(cfg))
     spec = lambda s: jax.tree.map(lambda x: (x.shape, x.dtype, x.weak_type), s)  # noqa: E731
     spec0 = spec(state)
     for _ in range(2):
@@ -83,10 +84,12 @@ def test_warp_env_in_the_training_loop():
     assert spec(state) == spec0
     assert progs.trace_counts["train_chunk"] == 1
     m = jax.device_get(metrics)
-    assert m["finite"] == 1.0
+    assert np.all(m["finite"] == 1.0)
     for k in ("critic_loss", "actor_loss", "q_mean"):
-        assert np.isfinite(m[k]), k
-    assert int(np.min(state.env.episode)) >= 1  # every env finished an episode and restarted
+        assert np.isfinite(m[k]).all(), k
+    # Every env of both seeds finished an episode and restarted; the seeds differ.
+    assert state.env.episode.shape == (2, N) and int(np.min(state.env.episode)) >= 1
+    assert not np.allclose(state.env.obs[0], state.env.obs[1])
 
 
 def test_physics_choice():
