@@ -27,7 +27,7 @@ def names() -> tuple[str, ...]:
 
 def resolve_physics(name: str, physics: str, platform: str) -> str:
     """The MJX implementation a run of task `name` uses: 'auto' is 'warp' on a GPU where the
-    warp-lang package is installed, else 'jax'; the toy tasks are pure JAX ('jax')."""
+    warp-lang package is installed and finds CUDA, else 'jax'; the toy tasks are pure JAX."""
     if physics not in ("auto", "jax", "warp"):
         raise ValueError(f"unknown physics {physics!r}; valid: auto, jax, warp")
     if name not in _BRAX_TASKS:
@@ -36,9 +36,9 @@ def resolve_physics(name: str, physics: str, platform: str) -> str:
         return "jax"
     if physics != "auto":
         return physics
-    from envs.warp_pipeline import warp_installed
+    from envs.warp_pipeline import warp_has_cuda
 
-    return "warp" if platform == "gpu" and warp_installed() else "jax"
+    return "warp" if platform == "gpu" and warp_has_cuda() else "jax"
 
 
 def make(name: str, *, episode_length: int = 1000, **kwargs: Any) -> VecEnv:

@@ -37,6 +37,15 @@ def warp_installed() -> bool:
     return bool(WARP_INSTALLED)
 
 
+def warp_has_cuda() -> bool:
+    """Whether warp-lang is installed and finds a CUDA device (its driver loads)."""
+    if not warp_installed():
+        return False
+    import warp
+
+    return bool(warp.is_cuda_available())
+
+
 # Solver options Brax sets on its MJX System (sys.opt) without writing them into sys.mj_model
 # (ant and humanoid: iterations 1, ls_iterations 4, Euler damping off).
 _SOLVER_OPTIONS = ("timestep", "iterations", "ls_iterations", "solver", "cone", "tolerance",

@@ -39,7 +39,8 @@ class Config:
     physics: Literal["auto", "jax", "warp"] = "auto"
     """MJX implementation that steps the MuJoCo tasks: 'jax' (MJX's JAX code, Brax's pipeline),
     'warp' (MuJoCo Warp kernels; needs warp-lang: pip install -e '.[warp]'), or 'auto': warp
-    on a GPU where warp-lang is installed, else jax. config.json records the one used."""
+    on a GPU where warp-lang is installed and finds CUDA, else jax. config.json records the
+    one used."""
     seed: int = 0
     """Random seed: networks, env resets, exploration and minibatches all derive from it."""
     num_seeds: int = 1

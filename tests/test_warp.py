@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs.warp_pipeline import WARP_KEEPS, task_model, warp_installed
+from envs.warp_pipeline import WARP_KEEPS, task_model, warp_has_cuda, warp_installed
 from fpdrl_mjx import loop
 from fpdrl_mjx.config import Config
 
@@ -95,7 +95,8 @@ def test_warp_env_in_the_training_loop():
 def test_physics_choice():
     assert envs.resolve_physics("point", "auto", "gpu") == "jax"
     assert envs.resolve_physics("ant", "auto", "cpu") == "jax"
-    assert envs.resolve_physics("ant", "auto", "gpu") == "warp"
+    # (On this CPU-only machine Warp finds no CUDA driver, so auto keeps JAX even for a "gpu".)
+    assert envs.resolve_physics("ant", "auto", "gpu") == ("warp" if warp_has_cuda() else "jax")
     assert envs.resolve_physics("ant", "jax", "gpu") == "jax"
     assert envs.resolve_physics("ant", "warp", "cpu") == "warp"
     with pytest.raises(ValueError, match="pure JAX"):
