@@ -64,8 +64,9 @@ def task_model(sys: Any, keep: tuple[str, ...] = ()) -> Any:
         value = getattr(sys.opt, name, None)
         if name in keep or value is None:
             continue
-        if float(value) != float(getattr(mj_model.opt, name)):
-            setattr(mj_model.opt, name, type(getattr(mj_model.opt, name))(value))
+        current = getattr(mj_model.opt, name)
+        if not np.isclose(float(value), float(current), rtol=1e-6, atol=0.0):  # float32 sys.opt
+            setattr(mj_model.opt, name, type(current)(value))
     return mj_model
 
 
