@@ -27,17 +27,20 @@ def names() -> tuple[str, ...]:
 
 def resolve_physics(name: str, physics: str, platform: str) -> str:
     """The MJX implementation a run of task `name` uses: 'auto' is 'warp' on a GPU where the
-    warp-lang package is installed and finds CUDA, else 'jax'; the toy tasks are pure JAX."""
+    warp-lang package is installed and finds CUDA, else 'jax'; the toy tasks are pure JAX.
+    'warp' without warp-lang is refused here (ValueError), before anything is built."""
     if physics not in ("auto", "jax", "warp"):
         raise ValueError(f"unknown physics {physics!r}; valid: auto, jax, warp")
     if name not in _BRAX_TASKS:
         if physics == "warp":
             raise ValueError(f"physics 'warp' is for the MuJoCo tasks; {name!r} is pure JAX")
         return "jax"
+    from envs.warp_pipeline import warp_has_cuda, warp_installed
+
+    if physics == "warp" and not warp_installed():
+        raise ValueError("warp needs warp-lang (pip install -e '.[warp]')")
     if physics != "auto":
         return physics
-    from envs.warp_pipeline import warp_has_cuda
-
     return "warp" if platform == "gpu" and warp_has_cuda() else "jax"
 
 

@@ -70,7 +70,7 @@ def resolved(cfg: Config) -> Config:
 
 
 def make_env(cfg: Config) -> Any:
-    physics = envs.resolve_physics(cfg.env, cfg.physics, jax.default_backend())
+    physics = resolved(cfg).physics
     if physics == "jax":
         return envs.make(cfg.env, episode_length=cfg.episode_length)
     # Warp sizes its shared contact buffer for the most envs one call steps: a device's share
@@ -80,18 +80,14 @@ def make_env(cfg: Config) -> Any:
     return envs.make(cfg.env, episode_length=cfg.episode_length, physics=physics, worlds=worlds)
 
 
-def check(cfg: Config) -> None:
+def check(cfg: Config) -> Config:
+    """Refuses a bad config with a ConfigError; returns it with its 'auto' choices made."""
     visible = len(jax.devices())
     requested = cfg.num_devices
     # An impossible count is refused by validate itself; check the rest against 1 device then.
     n = visible if requested is None else (requested if 1 <= requested <= visible else 1)
     validate(cfg, envs.names(), num_devices=n, visible_devices=visible)
-    physics = resolved(cfg).physics
-    if physics == "warp":
-        from envs.warp_pipeline import warp_installed
-
-        if not warp_installed():
-            raise ConfigError("--physics: warp needs warp-lang (pip install -e '.[warp]')")
+    return resolved(cfg)
 
 
 def seeds(cfg: Config) -> list[int]:
@@ -159,8 +155,7 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     `stop_after_chunks` stops (with a checkpoint) after that many chunks of this call, as a
     signal would: used by the resume tests.
     """
-    check(cfg)
-    cfg = resolved(cfg)
+    cfg = check(cfg)
     resuming = cfg.restore is not None
     primary = jax.process_index() == 0  # of several hosts, one logs; all take part in the rest
     quiet = quiet or not primary
@@ -368,8 +363,7 @@ def evaluate_checkpoint(cfg: Config) -> dict[str, Any]:
     The restore target is built from the saved config, so a GPU checkpoint restores on a CPU.
     With the run's own episode count and seed it reproduces the eval logged at that step.
     """
-    check(cfg)
-    cfg = resolved(cfg)
+    cfg = check(cfg)
     run_dir = Path(cfg.restore)
     episodes = cfg.episodes or cfg.eval_episodes or 10
     eval_cfg = dataclasses.replace(cfg, eval_episodes=episodes)
