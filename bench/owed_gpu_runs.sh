@@ -40,4 +40,10 @@ case "${1:-1}" in
         --eval-every 3145728 --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/antw 2>&1 \
         | grep -v -iE "warn" | tail -20
       cp /tmp/antw/metrics.jsonl "$OUT"/metrics_warp.jsonl ;;
+  8)  # issue 4: cost of the log-prob (trace modes at d = 8 and 17) and of bf16 matmuls, then
+      # the whole loop with bf16 matmuls
+      timeout 330 python bench/logprob.py --batch-size 8192 --out "$OUT"/logprob.json 2>&1 \
+        | grep -v -iE "warn" | tail -14
+      timeout 250 python bench/throughput.py --env ant --num-envs 2048 --variants fpdrl fpdrl_bf16 sac_bf16 \
+        --out "$OUT"/throughput_bf16.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
 esac

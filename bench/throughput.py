@@ -25,7 +25,7 @@ def _peak_gb() -> float | None:
     return None if p is None else p / 2**30
 
 
-def run_ours(a: argparse.Namespace, actor: str, critic: str) -> dict:
+def run_ours(a: argparse.Namespace, actor: str, critic: str, dtype: str = "float32") -> dict:
     import dataclasses
 
     from fpdrl_mjx.config import Config
@@ -39,14 +39,15 @@ def run_ours(a: argparse.Namespace, actor: str, critic: str) -> dict:
         total_steps=chunk * (1 + a.chunks), buffer_size=a.buffer_size,
         critic_hidden=(256, 256), actor_hidden=(256, 256), eval_every=0, eval_episodes=0,
         checkpoint_every=0, checkpoint_buffer=False, run_dir=f"/tmp/bench-{actor}-{critic}",
-        episode_length=1000, max_minutes=None,
+        episode_length=1000, max_minutes=None, matmul_dtype=dtype,
     )  # fmt: skip
     r = train(cfg, quiet=True)
     learn = r.records[1:]  # the first chunk is random acting only (learning_starts)
     sps = [x["env_steps_per_s"] for x in learn]
     ups = [x["updates_per_s"] for x in learn]
     return {
-        "variant": f"ours {actor}+{critic}", "env_steps_per_s": sorted(sps)[len(sps) // 2],
+        "variant": f"ours {actor}+{critic}" + ("" if dtype == "float32" else f" {dtype}"),
+        "env_steps_per_s": sorted(sps)[len(sps) // 2],
         "updates_per_s": sorted(ups)[len(ups) // 2], "compile_s": r.compile_s,
         "rollout_only_env_steps_per_s": r.records[0]["env_steps_per_s"], "peak_gb": _peak_gb(),
     }  # fmt: skip
@@ -106,6 +107,8 @@ VARIANTS = {
     "raw": run_raw,
     "fpdrl": lambda a: run_ours(a, "flow", "quantile"),
     "sac": lambda a: run_ours(a, "gaussian", "mean"),
+    "fpdrl_bf16": lambda a: run_ours(a, "flow", "quantile", "bfloat16"),
+    "sac_bf16": lambda a: run_ours(a, "gaussian", "mean", "bfloat16"),
     "brax_sac": run_brax_sac,
 }
 
@@ -119,7 +122,9 @@ def main() -> None:
     p.add_argument("--buffer-size", type=int, default=2**22)
     p.add_argument("--iters-per-chunk", type=int, default=64)
     p.add_argument("--chunks", type=int, default=3)
-    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument(
+        "--variants", nargs="+", choices=list(VARIANTS), default=["raw", "fpdrl", "sac", "brax_sac"]
+    )
     p.add_argument("--out", default="throughput.json")
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
@@ -147,21 +152,21 @@ def main() -> None:
     raw = next((r for r in rows if r["variant"].startswith("raw") and "error" not in r), None)
     print(f"\n{a.env}, {a.num_envs} envs, batch {a.batch_size}, {a.updates} updates/env step")
     cols = f"{'env-steps/s':>12} {'upd/s':>8} {'compile':>8} {'peak GiB':>8} {'vs brax':>8}"
-    print(f"{'variant':24} {cols}")
+    print(f"{'variant':30} {cols}")
     for r in rows:
         if "error" in r:
-            print(f"{r['variant']:24} ERROR {r['error'][-200:]!r}")
+            print(f"{r['variant']:30} ERROR {r['error'][-200:]!r}")
             continue
         ratio = r["env_steps_per_s"] / brax["env_steps_per_s"] if brax else float("nan")
         comp = "-" if r.get("compile_s") is None else f"{r['compile_s']:.1f}"
         peak = "-" if r.get("peak_gb") is None else f"{r['peak_gb']:.2f}"
         print(
-            f"{r['variant']:24} {r['env_steps_per_s']:>12,.0f} {r['updates_per_s']:>8,.0f} "
+            f"{r['variant']:30} {r['env_steps_per_s']:>12,.0f} {r['updates_per_s']:>8,.0f} "
             f"{comp:>8} {peak:>8} {ratio:>8.2f}"
         )
         if raw and "rollout_only_env_steps_per_s" in r:
             print(
-                f"{'  rollout part':24} {r['rollout_only_env_steps_per_s']:>12,.0f} "
+                f"{'  rollout part':30} {r['rollout_only_env_steps_per_s']:>12,.0f} "
                 f"(raw/rollout = {raw['env_steps_per_s'] / r['rollout_only_env_steps_per_s']:.2f})"
             )
 

@@ -16,6 +16,7 @@ from typing import Any, Literal
 ACTORS = ("flow", "gaussian")
 CRITICS = ("quantile", "mean")
 TRACES = ("auto", "exact", "hutchinson", "logdet")
+MATMUL_DTYPES = ("float32", "bfloat16")
 
 
 class ConfigError(ValueError):
@@ -114,6 +115,9 @@ class Config:
     """Hidden layer sizes of each critic."""
     actor_hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes of the Gaussian actor (and of the flow actor's state encoder: first)."""
+    matmul_dtype: Literal["float32", "bfloat16"] = "float32"
+    """Dtype of the networks' matmuls; parameters, optimiser state, norms, losses and the
+    log-density stay float32 (bfloat16: faster on a GPU, slower on a CPU)."""
 
     # --- logging, eval, checkpoints ---
     log_every: int = 262_144
@@ -246,6 +250,7 @@ def validate(
     need(cfg.actor in ACTORS, "actor", "one of " + ", ".join(ACTORS))
     need(cfg.critic in CRITICS, "critic", "one of " + ", ".join(CRITICS))
     need(cfg.trace in TRACES, "trace", "one of " + ", ".join(TRACES))
+    need(cfg.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", "one of " + ", ".join(MATMUL_DTYPES))
     for f in ("num_envs", "total_steps", "episode_length", "buffer_size", "batch_size"):
         need(getattr(cfg, f) > 0, f, "an integer > 0")
     for f in ("updates_per_step", "policy_delay", "flow_steps", "d_model", "num_layers"):

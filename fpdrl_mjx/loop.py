@@ -54,13 +54,16 @@ def make_actor(cfg: Config, action_size: int) -> Actor:
             hutchinson_probes=cfg.hutchinson_probes,
             auto_exact_max_dim=cfg.auto_exact_max_dim,
             obs_hidden=cfg.actor_hidden[:1],
+            dtype=jnp.dtype(cfg.matmul_dtype),
         )
-    return make_gaussian_actor(action_size, hidden=cfg.actor_hidden)
+    return make_gaussian_actor(
+        action_size, hidden=cfg.actor_hidden, dtype=jnp.dtype(cfg.matmul_dtype)
+    )
 
 
 def make_critic_for(cfg: Config) -> Critic:
     n_out = cfg.num_quantiles if cfg.critic == "quantile" else 1
-    return make_critic(n_out, hidden=cfg.critic_hidden)
+    return make_critic(n_out, hidden=cfg.critic_hidden, dtype=jnp.dtype(cfg.matmul_dtype))
 
 
 def make_optimizer(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:

@@ -1,6 +1,7 @@
 """Ensembled critics: output shape, independent inits, vmapped apply == per-critic apply."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -35,3 +36,19 @@ def test_critic_ensemble(num_outputs, num_critics):
     np.testing.assert_allclose(np.asarray(out), np.stack(per_critic), rtol=1e-5, atol=1e-6)
     for i in range(1, num_critics):
         assert not np.allclose(per_critic[i], per_critic[0])  # the critics' outputs differ too
+
+
+def test_critic_bfloat16_matmuls():
+    """bfloat16 matmuls: float32 parameters and outputs, close to the float32 critic's."""
+    obs = jax.random.normal(jax.random.key(0), (B, OBS_DIM))
+    act = jax.random.uniform(jax.random.key(1), (B, ACT_DIM), minval=-1.0, maxval=1.0)
+    f32, bf16 = (make_critic(4, hidden=HIDDEN, dtype=dt) for dt in (jnp.float32, jnp.bfloat16))
+    params = f32.init(jax.random.key(2), obs, act)
+    assert all(
+        x.dtype == jnp.float32
+        for x in jax.tree_util.tree_leaves(bf16.init(jax.random.key(2), obs, act))
+    )
+    q32, q16 = jax.jit(f32.apply)(params, obs, act), jax.jit(bf16.apply)(params, obs, act)
+    assert q16.dtype == jnp.float32
+    np.testing.assert_allclose(q16, q32, atol=2e-2 * float(np.abs(q32).max()))
+    assert not np.array_equal(np.asarray(q16), np.asarray(q32))

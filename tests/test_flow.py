@@ -301,6 +301,25 @@ def test_mode_is_zero_noise_flow():
     np.testing.assert_allclose(m, by_hand, rtol=1e-5, atol=2e-5)
 
 
+def test_bfloat16_matmuls_keep_float32_density():
+    """dtype=bfloat16 changes only the matmuls: same parameters (float32), float32 outputs, and
+    log-probs within bfloat16 rounding of the float32 network's."""
+    d = 3
+    obs, params = _obs(), jax.tree_util.tree_map(lambda x: x * 3.0, _params(d, 1))
+    f32, bf16 = (
+        make_flow_actor(d, trace="exact", dtype=dt, **_cfg(1)) for dt in (jnp.float32, jnp.bfloat16)
+    )
+    assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(bf16.init(KEY0, obs)))
+    key = jax.random.key(2)
+    (a32, lp32), (a16, lp16) = jax.jit(lambda p: [a.sample(p, obs, key) for a in (f32, bf16)])(
+        params
+    )
+    assert a16.dtype == lp16.dtype == jnp.float32
+    np.testing.assert_allclose(a16, a32, atol=3e-2)
+    np.testing.assert_allclose(lp16, lp32, rtol=0.1)  # bfloat16 keeps ~3 significant digits
+    assert not np.array_equal(np.asarray(lp16), np.asarray(lp32))  # the matmuls did change
+
+
 def test_invalid_config():
     with pytest.raises(ValueError):
         make_flow_actor(2, flow_steps=0)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -26,20 +26,25 @@ class CriticNet(nn.Module):
 
     num_outputs: int
     hidden: Sequence[int] = (256, 256, 256)
+    dtype: Any = jnp.float32  # matmul dtype; parameters and the output stay float32
 
     @nn.compact
     def __call__(self, obs: jax.Array, act: jax.Array) -> jax.Array:
         h = jnp.concatenate([obs, act], axis=-1)  # [..., o + d]
         for width in self.hidden:
-            h = nn.relu(nn.Dense(width)(h))
-        return nn.Dense(self.num_outputs)(h)
+            h = nn.relu(nn.Dense(width, dtype=self.dtype)(h))
+        return nn.Dense(self.num_outputs, dtype=self.dtype)(h).astype(obs.dtype)
 
 
 def make_critic(
-    num_outputs: int, *, hidden: Sequence[int] = (256, 256, 256), num_critics: int = 2
+    num_outputs: int,
+    *,
+    hidden: Sequence[int] = (256, 256, 256),
+    num_critics: int = 2,
+    dtype: Any = jnp.float32,
 ) -> Critic:
     """`num_critics` independently initialised critics evaluated together via jax.vmap."""
-    net = CriticNet(num_outputs=num_outputs, hidden=tuple(hidden))
+    net = CriticNet(num_outputs=num_outputs, hidden=tuple(hidden), dtype=dtype)
 
     def init(key: jax.Array, obs: jax.Array, act: jax.Array) -> Params:
         keys = jax.random.split(key, num_critics)  # one key per critic -> independent inits

@@ -216,14 +216,15 @@ class _TransformerBlock(nn.Module):
     d_model: int
     num_heads: int
     mlp_ratio: int = 4
+    dtype: Any = jnp.float32  # matmul dtype; parameters, norms and the residual stay float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         h = nn.LayerNorm()(x)
-        x = x + nn.MultiHeadDotProductAttention(num_heads=self.num_heads)(h)
+        x = x + nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype)(h)
         h = nn.LayerNorm()(x)
-        h = nn.Dense(self.mlp_ratio * self.d_model)(h)
-        h = nn.Dense(self.d_model)(nn.gelu(h))
+        h = nn.Dense(self.mlp_ratio * self.d_model, dtype=self.dtype)(h)
+        h = nn.Dense(self.d_model, dtype=self.dtype)(nn.gelu(h))
         return x + h
 
 
@@ -241,19 +242,25 @@ class FlowVelocityNet(nn.Module):
     obs_hidden: Sequence[int] = (256,)
     time_features: int = 32
     out_init_scale: float = 1e-3
+    dtype: Any = jnp.float32
+    """Dtype of the matmuls (bfloat16 halves their cost on a GPU); parameters, LayerNorms, the
+    residual stream and the output velocity stay float32, so the log-density is summed in
+    float32 whatever this is."""
 
     def setup(self) -> None:
-        self.obs_layers = [nn.Dense(h) for h in self.obs_hidden]
-        self.obs_out = nn.Dense(self.d_model)
-        self.action_embed = nn.Dense(self.d_model)
-        self.time_embed = nn.Dense(self.d_model)
+        dense = lambda n: nn.Dense(n, dtype=self.dtype)
+        self.obs_layers = [dense(h) for h in self.obs_hidden]
+        self.obs_out = dense(self.d_model)
+        self.action_embed = dense(self.d_model)
+        self.time_embed = dense(self.d_model)
         # Learned token-type embedding: attention is permutation-equivariant, so without it the
         # blocks could not tell the action token from the time/state tokens.
         self.token_embed = self.param(
             "token_embed", nn.initializers.normal(0.02), (3, self.d_model)
         )
         self.blocks = [
-            _TransformerBlock(self.d_model, self.num_heads) for _ in range(self.num_layers)
+            _TransformerBlock(self.d_model, self.num_heads, dtype=self.dtype)
+            for _ in range(self.num_layers)
         ]
         self.final_ln = nn.LayerNorm()
         # Small (not zero) output init: the initial flow is ~identity, so the initial policy is
@@ -264,6 +271,7 @@ class FlowVelocityNet(nn.Module):
                 self.out_init_scale, "fan_in", "truncated_normal"
             ),
             bias_init=nn.initializers.zeros,
+            dtype=self.dtype,
         )
 
     def encode_state(self, obs: jax.Array) -> jax.Array:
@@ -271,7 +279,7 @@ class FlowVelocityNet(nn.Module):
         h = obs
         for layer in self.obs_layers:
             h = nn.gelu(layer(h))
-        return self.obs_out(h)
+        return self.obs_out(h).astype(obs.dtype)
 
     def velocity(self, t: jax.Array, a: jax.Array, s_tok: jax.Array) -> jax.Array:
         """(t scalar, a[d], s_tok[d_model]) -> v[d] for ONE sample (vmap for batches)."""
@@ -280,7 +288,7 @@ class FlowVelocityNet(nn.Module):
         x = jnp.stack([a_tok, t_tok, s_tok], axis=0) + self.token_embed  # [3, d_model]
         for block in self.blocks:
             x = block(x)
-        return self.head(self.final_ln(x[0]))  # read out the action token -> [d]
+        return self.head(self.final_ln(x[0])).astype(a.dtype)  # the action token's -> [d]
 
     def __call__(self, t: jax.Array, a: jax.Array, obs: jax.Array) -> jax.Array:
         """Unbatched convenience path (used for init): (t, a[d], obs[obs_dim]) -> v[d]."""
@@ -298,12 +306,14 @@ def make_flow_actor(
     hutchinson_probes: int = 1,
     auto_exact_max_dim: int = 6,
     obs_hidden: Sequence[int] = (256,),
+    dtype: Any = jnp.float32,
 ) -> Actor:
     """Flow-matching actor: tanh(Euler-integrated Transformer flow from N(0, I_d)), with log_prob.
 
     trace: "exact" (d JVPs per step), "hutchinson" (`hutchinson_probes` JVPs per step, unbiased),
     "logdet" (exact log|det| of each Euler step: d JVPs + a d x d slogdet), or "auto" ("exact" if
-    action_dim <= auto_exact_max_dim else "hutchinson"). Resolved here, once.
+    action_dim <= auto_exact_max_dim else "hutchinson"). Resolved here, once. dtype: of the
+    velocity field's matmuls (see `FlowVelocityNet.dtype`).
     """
     if flow_steps < 1:
         raise ValueError(f"flow_steps must be >= 1, got {flow_steps}")
@@ -318,6 +328,7 @@ def make_flow_actor(
         num_layers=num_layers,
         num_heads=num_heads,
         obs_hidden=tuple(obs_hidden),
+        dtype=dtype,
     )
 
     def init(key: jax.Array, obs: jax.Array) -> Params:

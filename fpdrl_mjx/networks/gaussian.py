@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -21,14 +22,15 @@ class GaussianPolicyNet(nn.Module):
     hidden: Sequence[int] = (256, 256)
     min_log_std: float = -5.0
     max_log_std: float = 2.0
+    dtype: Any = jnp.float32  # matmul dtype; parameters and the outputs stay float32
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         h = obs
         for width in self.hidden:
-            h = nn.relu(nn.Dense(width)(h))
-        mean = nn.Dense(self.action_dim)(h)
-        raw = nn.Dense(self.action_dim)(h)
+            h = nn.relu(nn.Dense(width, dtype=self.dtype)(h))
+        mean = nn.Dense(self.action_dim, dtype=self.dtype)(h).astype(obs.dtype)
+        raw = nn.Dense(self.action_dim, dtype=self.dtype)(h).astype(obs.dtype)
         # Smooth squash into [min, max] (CleanRL SAC) rather than a hard clip, so the gradient
         # never vanishes abruptly at the bounds.
         lo, hi = self.min_log_std, self.max_log_std
@@ -42,6 +44,7 @@ def make_gaussian_actor(
     hidden: Sequence[int] = (256, 256),
     min_log_std: float = -5.0,
     max_log_std: float = 2.0,
+    dtype: Any = jnp.float32,
 ) -> Actor:
     """Tanh-squashed diagonal Gaussian actor: action = tanh(mean + std * eps), eps ~ N(0, I)."""
     net = GaussianPolicyNet(
@@ -49,6 +52,7 @@ def make_gaussian_actor(
         hidden=tuple(hidden),
         min_log_std=min_log_std,
         max_log_std=max_log_std,
+        dtype=dtype,
     )
 
     def init(key: jax.Array, obs: jax.Array) -> Params:
