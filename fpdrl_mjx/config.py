@@ -117,7 +117,7 @@ class Config:
     """Hidden layer sizes of the Gaussian actor (and of the flow actor's state encoder: first)."""
     matmul_dtype: Literal["float32", "bfloat16"] = "float32"
     """Dtype of the networks' matmuls; parameters, optimiser state, norms, losses and the
-    log-density stay float32 (bfloat16: faster on a GPU, slower on a CPU)."""
+    log-density stay float32 (bfloat16 is meant for GPU tensor cores; costs in BENCHMARKS.md)."""
 
     # --- logging, eval, checkpoints ---
     log_every: int = 262_144
