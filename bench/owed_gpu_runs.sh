@@ -28,7 +28,7 @@ case "${1:-1}" in
   6)  # issue 9: the ablations on halfcheetah (several calls' worth: pass a subset of variants)
       timeout 590 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
         --variants ${VARIANTS:-fpdrl sac} --out-dir "$OUT"/abl 2>&1 | grep -v -iE "warn|warp" | tail -20 ;;
-  7)  # issue 10: MJX's Warp implementation (carry .wp1/.wp2/.wp3 over three warm calls first,
+  7)  # issue 10: MJX's Warp implementation (carry .wp1 with .whl, then .wp2, in two warm calls,
       # see bench/fetch_warp.sh): raw stepping, ours on JAX vs ours on Warp in the same call,
       # then a short FP-DRL training run on Warp
       source bench/warp_unpack.sh || exit 1
