@@ -36,6 +36,7 @@ case "${1:-1}" in
         --steps 20 --out "$OUT"/env_step_warp.json 2>&1 | grep -v -iE "warn" | tail -6
       timeout 90 python bench/env_step.py --envs humanoid --sizes 8192 --variants warp \
         --steps 20 --out "$OUT"/env_step_warp_humanoid.json 2>&1 | grep -v -iE "warn" | tail -3
+      [ "${MINUTES:-2}" = 0 ] && exit 0  # MINUTES=0: the stepping comparison only
       timeout 200 python run.py --env ant --num-envs 2048 --physics warp --max-minutes "${MINUTES:-2}" \
         --eval-every 3145728 --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/antw 2>&1 \
         | grep -v -iE "warn" | tail -20
