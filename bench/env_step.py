@@ -23,6 +23,11 @@ VARIANTS = {
     "brax-nocmdbuf": ("--xla_gpu_enable_command_buffer=", "brax"),
     "brax-graphs0": ("--xla_gpu_graph_level=0", "brax"),
     "mjx-direct": ("", "mjx"),
+    # MJX's own GPU advice: Triton's GEMM emitter for every matmul it supports
+    "ours-triton-gemm": ("--xla_gpu_triton_gemm_any=True", "ours"),
+    # the conjugate-gradient solver instead of the tasks' Newton (no per-env Cholesky), same
+    # iteration counts: a physics change, so a measurement, not a default
+    "ours-cg": ("", "ours-cg"),
     "warp": ("", "warp"),  # our envs on MJX's Warp implementation (needs warp-lang)
 }
 
@@ -34,13 +39,21 @@ def child(env_name: str, n: int, path: str, steps: int) -> dict:
     import jax
     import jax.numpy as jnp
 
-    if path in ("ours", "ours-unfused", "warp"):
+    if path in ("ours", "ours-unfused", "ours-cg", "warp"):
         import envs
 
         if path == "warp":
             venv = envs.make(env_name, physics="warp", worlds=n)
         else:
-            venv = envs.make(env_name, fused_substeps=path == "ours")
+            venv = envs.make(env_name, fused_substeps=path != "ours-unfused")
+        if path == "ours-cg":
+            import mujoco
+
+            from envs.brax_tasks import fused_pipeline_step
+
+            benv = venv.brax_env
+            benv.sys = benv.sys.replace(opt=benv.sys.opt.replace(solver=mujoco.mjtSolver.mjSOL_CG))
+            benv.pipeline_step = fused_pipeline_step(benv)  # it captured the old sys
         state = jax.jit(lambda k: venv.reset(k, n))(jax.random.PRNGKey(0))
         step = venv.step
         act_size = venv.action_size

@@ -13,8 +13,8 @@ case "${1:-1}" in
       timeout 150 python bench/profile_step.py --envs ant --sizes ${PROFILE_SIZES:-2048 8192} --reps 5 \
         --trace-steps 3 --out "$OUT"/profile.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
   2)  # issues 4 and 10: raw MJX stepping, variant by variant
-      timeout 560 python bench/env_step.py --envs ant humanoid --sizes 2048 8192 \
-        --variants brax ours mjx-direct brax-nocmdbuf --steps 100 --out "$OUT"/env_step.json 2>&1 \
+      timeout 560 python bench/env_step.py --envs ant --sizes 8192 --steps 50 \
+        --variants brax ours ours-triton-gemm ours-cg brax-nocmdbuf mjx-direct --out "$OUT"/env_step.json 2>&1 \
         | grep -v -iE "warn|warp" | tail -20 ;;
   3)  # issue 4: whole-loop throughput, ours vs Brax SAC at equal batch / UTD / widths
       timeout 560 python bench/throughput.py --env ant --num-envs 2048 --out "$OUT"/throughput.json 2>&1 \
