@@ -45,6 +45,6 @@ case "${1:-1}" in
       # the whole loop with bf16 matmuls
       timeout 330 python bench/logprob.py --batch-size 8192 --out "$OUT"/logprob.json 2>&1 \
         | grep -v -iE "warn" | tail -14
-      timeout 250 python bench/throughput.py --env ant --num-envs 2048 --variants fpdrl fpdrl_bf16 sac_bf16 \
+      timeout 250 python bench/throughput.py --env ant --num-envs 2048 --variants fpdrl fpdrl_bf16 sac sac_bf16 \
         --out "$OUT"/throughput_bf16.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
 esac

@@ -39,7 +39,8 @@ def run_ours(a: argparse.Namespace, actor: str, critic: str, dtype: str = "float
         updates_per_step=a.updates, learning_starts=chunk, log_every=chunk,
         total_steps=chunk * (1 + a.chunks), buffer_size=a.buffer_size,
         critic_hidden=(256, 256), actor_hidden=(256, 256), eval_every=0, eval_episodes=0,
-        checkpoint_every=0, checkpoint_buffer=False, run_dir=tempfile.mkdtemp(prefix=f"bench-{actor}-{critic}-"),
+        checkpoint_every=0, checkpoint_buffer=False,
+        run_dir=tempfile.mkdtemp(prefix=f"bench-{actor}-{critic}-"),
         episode_length=1000, max_minutes=None, matmul_dtype=dtype,
     )  # fmt: skip
     r = train(cfg, quiet=True)

@@ -1,12 +1,14 @@
-"""Does the physics backend change what is learned? `--physics jax` vs `--physics warp`.
+"""Does a setting change what is learned? One flag, two values, same seeds (default: the physics
+backend, `--physics jax` vs `--physics warp`; also e.g. `--flag matmul-dtype --values float32
+bfloat16`).
 
-The same env, seeds (vmapped in one program: `--num-seeds`), steps and flags for both; each a
-`run.py` process. Prints, per backend, the paper's metric per seed (highest eval return in the
+The same env, seeds (vmapped in one program: `--num-seeds`), steps and other flags for both; each
+a `run.py` process. Prints, per value, the paper's metric per seed (highest eval return in the
 last 10% of training), its mean +- std, and the whole-loop env-steps/s (median over chunks after
-the first). The backends agree if the means differ by less than the seeds' spread.
+the first). The values agree if the means differ by less than the seeds' spread.
 
-    python bench/physics_parity.py --env ant --num-envs 2048 --total-steps 3145728 --out $OUT/p.json
-    python bench/physics_parity.py --env inverted_pendulum --num-envs 8 --total-steps 4000 \
+    python bench/parity.py --env ant --num-envs 2048 --total-steps 3145728 --out $OUT/p.json
+    python bench/parity.py --env inverted_pendulum --num-envs 8 --total-steps 4000 \
         --extra "--preset smoke"  # CPU
 """
 
@@ -27,15 +29,15 @@ sys.path.insert(0, str(ROOT))
 from fpdrl_mjx.report import mean_std, paper_metric  # noqa: E402
 
 
-def run(a: argparse.Namespace, tmp: Path, physics: str) -> dict:
-    run_dir = tmp / physics
+def run(a: argparse.Namespace, tmp: Path, value: str) -> dict:
+    run_dir = tmp / value
     cmd = [sys.executable, str(ROOT / "run.py"), "--env", a.env, *shlex.split(a.extra),
            "--num-envs", str(a.num_envs), "--total-steps", str(a.total_steps),
-           "--num-seeds", str(a.seeds), "--physics", physics, "--checkpoint-every", "0",
+           "--num-seeds", str(a.seeds), f"--{a.flag}", value, "--checkpoint-every", "0",
            "--no-checkpoint-buffer", "--run-dir", str(run_dir)]  # fmt: skip
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode:
-        return {"physics": physics, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
+        return {"value": value, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
     recs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     per_seed = []
     for s in sorted({x.get("seed", 0) for x in recs}):
@@ -43,7 +45,7 @@ def run(a: argparse.Namespace, tmp: Path, physics: str) -> dict:
     steps = sorted({x["env_steps"] for x in recs})
     sps = [x["env_steps_per_s"] for x in recs if x["env_steps"] != steps[0]]
     mean, std = mean_std(per_seed)
-    return {"physics": physics, "per_seed": per_seed, "mean": mean, "std": std,
+    return {"value": value, "per_seed": per_seed, "mean": mean, "std": std,
             "env_steps_per_s": statistics.median(sps) if sps else None}  # fmt: skip
 
 
@@ -53,21 +55,24 @@ def main() -> int:
     p.add_argument("--num-envs", type=int, default=2048)
     p.add_argument("--total-steps", type=int, default=3_145_728)
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--flag", default="physics", help="the run.py flag compared, without --")
+    p.add_argument("--values", nargs=2, default=["jax", "warp"])
     p.add_argument("--extra", default="", help="flags passed to both runs (before the others)")
-    p.add_argument("--out", type=Path, default=Path("physics_parity.json"))
+    p.add_argument("--out", type=Path, default=Path("parity.json"))
     a = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [run(a, Path(tmp), physics) for physics in ("jax", "warp")]
-    a.out.write_text(json.dumps(rows, indent=1))
-    print(f"\n{a.env}, {a.num_envs} envs, {a.total_steps} steps, {a.seeds} seeds")
+        rows = [run(a, Path(tmp), v) for v in a.values]
+    a.out.write_text(json.dumps({"flag": a.flag, "rows": rows}, indent=1))
+    print(f"\n{a.env}, {a.num_envs} envs, {a.total_steps} steps, {a.seeds} seeds, --{a.flag}")
+    w = max(len(v) for v in a.values)
     for r in rows:
         if "error" in r:
-            print(f"{r['physics']:5} ERROR {r['error']}")
+            print(f"{r['value']:{w}} ERROR {r['error']}")
             continue
         seeds = " ".join(f"{v:.1f}" for v in r["per_seed"])
         std = f" +- {r['std']:.1f}" if r["std"] is not None else ""
         sps = f"{r['env_steps_per_s']:,.0f}" if r["env_steps_per_s"] else "-"
-        print(f"{r['physics']:5} {r['mean']:.1f}{std}  (seeds {seeds})  {sps} env-steps/s")
+        print(f"{r['value']:{w}} {r['mean']:.1f}{std}  (seeds {seeds})  {sps} env-steps/s")
     return 0
 
 
