@@ -6,9 +6,11 @@ set -u
 source bench/gpu_prelude.sh
 case "${1:-1}" in
   1)  # issue 2: ~5 min of FP-DRL on ant at 2048 envs, then its metrics and plot
-      timeout 480 python run.py --env ant --num-envs 2048 --max-minutes "${MINUTES:-5}" --eval-every 3145728 \
-        --checkpoint-every 0 --no-checkpoint-buffer --run-dir /tmp/ant 2>&1 | grep -v -iE "warn|warp" | tail -40
-      cp /tmp/ant/metrics.jsonl /tmp/ant/config.json /tmp/ant/curves.png "$OUT"/
+      # (the run dir is under $OUT, so a run cut short by the call's limit still returns its metrics)
+      timeout $((60 * ${MINUTES:-5} + 200)) python run.py --env ant --num-envs 2048 --max-minutes "${MINUTES:-5}" \
+        --eval-every 3145728 --checkpoint-every 0 --no-checkpoint-buffer --run-dir "$OUT"/ant 2>&1 \
+        | grep -v -iE "warn|warp" | tail -40
+      rm -rf "$OUT"/ant/checkpoints
       # issue 10: where one env step's time goes (stages and kernels), ant at both sizes
       timeout 150 python bench/profile_step.py --envs ant --sizes ${PROFILE_SIZES:-2048 8192} --reps 5 \
         --trace-steps 3 --out "$OUT"/profile.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
