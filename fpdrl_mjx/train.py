@@ -22,7 +22,9 @@ from fpdrl_mjx.config import Config, ConfigError, validate
 from fpdrl_mjx.logger import MetricsWriter, Progress, log_line
 
 # Metrics that measure time, not learning: they differ between otherwise identical runs.
-TIMING_KEYS = ("wall_time_s", "env_steps_per_s", "updates_per_s", "eval_time_s")
+TIMING_KEYS = (
+    "wall_time_s", "env_steps_per_s", "updates_per_s", "eval_time_s", "compile_s", "peak_memory_gb",
+)  # fmt: skip
 
 
 class Diverged(RuntimeError):
@@ -240,6 +242,7 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
                             + (f" (seed {seed})" if cfg.num_seeds > 1 else "")
                             + "; the last checkpoint is kept"
                         )
+                mem = peak_memory_gb()
                 records: list[dict[str, Any]] = [
                     {
                         "env_steps": env_steps,
@@ -247,6 +250,8 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
                         "wall_time_s": time.perf_counter() - wall0,
                         "env_steps_per_s": cfg.steps_per_chunk() * cfg.num_seeds / dt,
                         "updates_per_s": m["learning_iters"] * cfg.updates_per_step / dt,
+                        "compile_s": compile_s,  # of this process's train_chunk
+                        **({} if mem is None else {"peak_memory_gb": mem}),  # device 0, so far
                         **{k: v for k, v in m.items() if k != "learning_iters"},
                     }
                     for seed, m in zip(seeds(cfg), ms, strict=True)
