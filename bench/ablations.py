@@ -17,12 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import subprocess
 import sys
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from _trainer import train
 
 # name: flags that make the variant (everything else identical)
 VARIANTS: dict[str, list[str]] = {
@@ -50,27 +48,22 @@ def main() -> int:
     p.add_argument("--out-dir", type=Path, default=Path("ablations"))
     p.add_argument("--timeout-s", type=float, default=None, help="per variant")
     a = p.parse_args()
+    taken = [str(a.out_dir / v) for v in a.variants if (a.out_dir / v).exists()]
+    if taken:  # run.py would refuse to write over them, variant by variant, after each compile
+        p.error(f"{', '.join(taken)} already hold runs: pick a new --out-dir")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     eval_every = a.eval_every or max(a.total_steps // 20, 1)
     rows = []
     for name in a.variants:
         run_dir = a.out_dir / name
-        cmd = [
-            sys.executable, str(ROOT / "run.py"), "--env", a.env, *VARIANTS[name],
-            "--total-steps", str(a.total_steps), "--seed", str(a.seed),
-            "--num-seeds", str(a.num_seeds), "--eval-every", str(eval_every),
-            "--checkpoint-every", "0", "--no-checkpoint-buffer", "--run-dir", str(run_dir),
-            *(["--num-envs", str(a.num_envs)] if a.num_envs else []), *shlex.split(a.extra),
-        ]  # fmt: skip
-        t = time.perf_counter()
-        try:
-            r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout_s)
-            rc, err = r.returncode, r.stderr
-        except subprocess.TimeoutExpired:
-            rc, err = -1, "timed out"
-        row = {"variant": name, "rc": rc, "wall_s": time.perf_counter() - t, "cmd": cmd}
-        if rc:
-            row["error"] = err.strip().splitlines()[-1] if err.strip() else f"exit {rc}"
+        t = train(a.env, run_dir, *VARIANTS[name], "--total-steps", str(a.total_steps),
+                  "--seed", str(a.seed), "--num-seeds", str(a.num_seeds),
+                  "--eval-every", str(eval_every),
+                  *(["--num-envs", str(a.num_envs)] if a.num_envs else []),
+                  *shlex.split(a.extra), timeout=a.timeout_s)  # fmt: skip
+        row = {"variant": name, "rc": t.rc, "wall_s": t.wall_s, "cmd": t.cmd}
+        if t.rc:
+            row["error"] = t.error
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "cmd"}), flush=True)
     (a.out_dir / "ablations.json").write_text(json.dumps(rows, indent=1))

@@ -27,8 +27,9 @@ import sys
 import time
 from pathlib import Path
 
+from _trainer import train
+
 HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
 
 
 def child_brax(algo: str, a: argparse.Namespace) -> None:
@@ -69,22 +70,13 @@ def child_brax(algo: str, a: argparse.Namespace) -> None:
 
 
 def run_ours(a: argparse.Namespace) -> list[dict]:
-    run_dir = a.out_dir / "ours"
-    cmd = [sys.executable, str(ROOT / "run.py"), "--env", a.env, "--seed", str(a.seed),
-           "--max-minutes", str(a.minutes), "--run-dir", str(run_dir), "--checkpoint-every", "0",
-           "--no-checkpoint-buffer", *shlex.split(a.ours_flags)]  # fmt: skip
-    try:  # --max-minutes stops training; the final eval and plot follow, so allow a margin
-        subprocess.run(cmd, capture_output=True, text=True, timeout=60 * a.minutes + 600)
-    except subprocess.TimeoutExpired:
-        pass
-    path = run_dir / "metrics.jsonl"
-    recs = (
-        [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.exists() else []
-    )
+    # --max-minutes stops training; the final eval and plot follow, so allow a margin.
+    t = train(a.env, a.out_dir / "ours", "--seed", str(a.seed), "--max-minutes", str(a.minutes),
+              *shlex.split(a.ours_flags), timeout=60 * a.minutes + 600)  # fmt: skip
     # wall_time_s counts from the start of init + compile, like Brax's clock from train() on.
     return [
         {"wall_s": r["wall_time_s"], "env_steps": r["env_steps"], "eval_return": r["eval_return"]}
-        for r in recs
+        for r in t.records
         if r.get("eval_return") is not None
     ]
 
@@ -142,6 +134,8 @@ def main() -> int:
     if a.child:
         child_brax(a.child, a)
         return 0
+    if "ours" in a.trainers and (a.out_dir / "ours").exists():
+        p.error(f"{a.out_dir / 'ours'} already exists: pick a new --out-dir")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     curves = {}

@@ -17,36 +17,29 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from _trainer import ROOT, steady_env_steps_per_s, train
+
 sys.path.insert(0, str(ROOT))
 
 from fpdrl_mjx.report import mean_std, paper_metric  # noqa: E402
 
 
 def run(a: argparse.Namespace, tmp: Path, value: str) -> dict:
-    run_dir = tmp / value
-    cmd = [sys.executable, str(ROOT / "run.py"), "--env", a.env, *shlex.split(a.extra),
-           "--num-envs", str(a.num_envs), "--total-steps", str(a.total_steps),
-           "--num-seeds", str(a.seeds), f"--{a.flag}", value, "--checkpoint-every", "0",
-           "--no-checkpoint-buffer", "--run-dir", str(run_dir)]  # fmt: skip
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode:
-        return {"value": value, "error": (r.stderr.strip().splitlines() or ["?"])[-1]}
-    recs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    t = train(a.env, tmp / value, *shlex.split(a.extra), "--num-envs", str(a.num_envs),
+              "--total-steps", str(a.total_steps), "--num-seeds", str(a.seeds),
+              f"--{a.flag}", value)  # fmt: skip
+    if t.rc:
+        return {"value": value, "error": t.error}
     per_seed = []
-    for s in sorted({x.get("seed", 0) for x in recs}):
-        per_seed.append(paper_metric([x for x in recs if x.get("seed", 0) == s]))
-    steps = sorted({x["env_steps"] for x in recs})
-    sps = [x["env_steps_per_s"] for x in recs if x["env_steps"] != steps[0]]
+    for s in sorted({x.get("seed", 0) for x in t.records}):
+        per_seed.append(paper_metric([x for x in t.records if x.get("seed", 0) == s]))
     mean, std = mean_std(per_seed)
     return {"value": value, "per_seed": per_seed, "mean": mean, "std": std,
-            "env_steps_per_s": statistics.median(sps) if sps else None}  # fmt: skip
+            "env_steps_per_s": steady_env_steps_per_s(t.records)}  # fmt: skip
 
 
 def main() -> int:

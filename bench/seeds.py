@@ -15,33 +15,19 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from _trainer import steady_env_steps_per_s, train
 
 
 def run(a: argparse.Namespace, tmp: Path, name: str, *flags: str) -> dict:
-    run_dir = tmp / name
-    cmd = [sys.executable, str(ROOT / "run.py"), "--env", a.env, "--num-envs", str(a.num_envs),
-           "--total-steps", str(a.total_steps), "--eval-episodes", "0", "--checkpoint-every", "0",
-           "--no-checkpoint-buffer", "--run-dir", str(run_dir), *flags,
-           *shlex.split(a.extra)]  # fmt: skip
-    t = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t
-    if r.returncode:
-        return {
-            "run": name,
-            "error": r.stderr.strip().splitlines()[-1:] or [f"exit {r.returncode}"],
-        }
-    recs = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    sps = [x["env_steps_per_s"] for x in recs[1:]] or [x["env_steps_per_s"] for x in recs]
-    return {"run": name, "wall_s": wall, "env_steps_per_s": statistics.median(sps)}
+    size = ["--num-envs", str(a.num_envs), "--total-steps", str(a.total_steps)]
+    t = train(a.env, tmp / name, *size, "--eval-episodes", "0", *flags, *shlex.split(a.extra))
+    if t.rc:
+        return {"run": name, "error": t.error}
+    return {"run": name, "wall_s": t.wall_s, "env_steps_per_s": steady_env_steps_per_s(t.records)}
 
 
 def main() -> int:

@@ -1,0 +1,64 @@
+"""Run `run.py` in a subprocess and read back its metrics: shared by the bench scripts that train.
+
+The scripts call the trainer as a user does (a fresh process, its own compile), so their
+timings include nothing a user would not pay for and nothing left over from another variant.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+# Every bench run trains only: no checkpoints (they would time disk, not training).
+NO_CHECKPOINTS = ("--checkpoint-every", "0", "--no-checkpoint-buffer")
+
+
+@dataclass
+class Trained:
+    """One `run.py` process: its exit status, last error line, wall-clock and metrics records."""
+
+    cmd: list[str]
+    rc: int
+    wall_s: float
+    error: str | None = None
+    records: list[dict] = field(default_factory=list)
+
+
+def train(env: str, run_dir: Path, *flags: str, timeout: float | None = None) -> Trained:
+    """`python run.py --env ENV --run-dir RUN_DIR FLAGS...` (no checkpoints), timed start to exit.
+
+    A run killed by `timeout` keeps whatever metrics it had written (rc -1, error "timed out").
+    """
+    cmd = [sys.executable, str(ROOT / "run.py"), "--env", env, "--run-dir", str(run_dir),
+           *NO_CHECKPOINTS, *flags]  # fmt: skip
+    t = time.perf_counter()
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        rc, err = r.returncode, r.stderr.strip()
+        error = (err.splitlines()[-1] if err else f"exit {rc}") if rc else None
+    except subprocess.TimeoutExpired:
+        rc, error = -1, "timed out"
+    wall = time.perf_counter() - t
+    return Trained(cmd, rc, wall, error, read_metrics(run_dir))
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    """The records of RUN_DIR/metrics.jsonl ([] if the run wrote none)."""
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def steady_env_steps_per_s(records: list[dict]) -> float | None:
+    """Whole-loop env-steps/s: the median over chunks after the first (which holds the compile)."""
+    first = min((r["env_steps"] for r in records), default=None)
+    sps = [r["env_steps_per_s"] for r in records if r["env_steps"] != first]
+    sps = sps or [r["env_steps_per_s"] for r in records]
+    return statistics.median(sps) if sps else None
