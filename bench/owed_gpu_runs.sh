@@ -49,4 +49,7 @@ case "${1:-1}" in
         | grep -v -iE "warn" | tail -14
       timeout 250 python bench/throughput.py --env ant --num-envs 2048 --variants fpdrl fpdrl_bf16 sac sac_bf16 \
         --out "$OUT"/throughput_bf16.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
+  9)  # issue 4: XLA's memory account of the compiled train_chunk at three sizes
+      timeout 400 python bench/memory.py --sizes 256 2048 8192 --compile --out "$OUT"/memory.json \
+        -- --env ant 2>&1 | grep -v -iE "warn|warp" | tail -6 ;;
 esac
