@@ -79,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     from fpdrl_mjx.config import ConfigError
     from fpdrl_mjx.train import Diverged
 
+    auto_warp = False
     try:
         if "--deterministic" in argv:
             _deterministic_xla()  # before parsing: --restore opens Orbax, which starts JAX
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             _deterministic_xla()
         from fpdrl_mjx import train as train_mod
 
-        train_mod.check(cfg)
+        auto_warp = cfg.physics == "auto" and train_mod.check(cfg).physics == "warp"
         if cfg.eval_only:
             out = train_mod.evaluate_checkpoint(cfg)
             print(json.dumps(out) if cfg.json else _format_eval(out))
@@ -105,6 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     except Diverged as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_DIVERGED
+    except Exception as e:
+        if auto_warp:  # the default took the Warp kernels: say how to run without them
+            e.add_note(
+                "note: --physics auto chose MuJoCo Warp on this GPU; "
+                "--physics jax runs MJX's JAX code instead"
+            )
+        raise
     return 0
 
 

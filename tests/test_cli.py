@@ -213,3 +213,21 @@ def test_deterministic_sets_the_xla_flag_once(monkeypatch):
     import os
 
     assert os.environ["XLA_FLAGS"] == "--xla_foo=1 --xla_gpu_deterministic_ops=true"
+
+
+@pytest.mark.parametrize("physics, noted", [("auto", True), ("jax", False)])
+def test_a_crash_under_auto_chosen_warp_says_how_to_avoid_it(physics, noted, monkeypatch):
+    from fpdrl_mjx import train as train_mod
+
+    def resolved(cfg):  # as on a GPU with warp-lang: auto means warp
+        return dataclasses.replace(cfg, physics="warp" if cfg.physics == "auto" else cfg.physics)
+
+    def train(cfg):
+        raise RuntimeError("kernel launch failed")
+
+    monkeypatch.setattr(train_mod, "resolved", resolved)
+    monkeypatch.setattr(train_mod, "train", train)
+    with pytest.raises(RuntimeError) as e:
+        cli.main(["--env", "ant", "--preset", "smoke", "--physics", physics])
+    notes = getattr(e.value, "__notes__", [])
+    assert any("--physics jax" in n for n in notes) == noted
