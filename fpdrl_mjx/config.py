@@ -84,8 +84,8 @@ class Config:
     """Adam learning rate of the critics."""
     alpha_lr: float = 3e-4
     """Adam learning rate of log-alpha."""
-    init_alpha: float = 0.1
-    """Initial temperature."""
+    init_alpha: float = 1.0
+    """Initial temperature (SAC's and Brax's start; see BENCHMARKS.md for 0.1 against 1.0)."""
     target_entropy: float | None = None
     """Target entropy of the temperature tuning; default -|A|."""
     max_grad_norm: float | None = None

@@ -56,6 +56,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         total_steps=64_000,
         learning_starts=1024,
         buffer_size=65_536,
+        init_alpha=0.1,  # the demo's settings were tuned with it (fpdrl_mjx/demos/multimodal.py)
         log_every=4096,
         eval_every=0,
         episode_length=1,
