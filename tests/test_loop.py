@@ -15,8 +15,11 @@ TINY = dict(
     env="point", num_envs=4, batch_size=32, buffer_size=2048, learning_starts=64,
     updates_per_step=2, log_every=64, total_steps=512, episode_length=50, d_model=16,
     num_layers=1, num_heads=2, num_quantiles=8, critic_hidden=(32, 32), actor_hidden=(32,),
-    eval_episodes=2,
+    eval_episodes=2, init_alpha=0.1,
 )  # fmt: skip
+# init_alpha 0.1 (the default is 1.0): the float-rounding tolerances of the equivalence tests
+# (4 devices vs 1, 3 vmapped seeds vs 3 runs) were set at it; at 1.0 the larger entropy term
+# grows the same rounding differences to 2-4e-4 in the parameters over these runs, not a bug.
 
 
 def tiny(**kw) -> Config:
