@@ -48,6 +48,14 @@ def train(env: str, run_dir: Path, *flags: str, timeout: float | None = None) ->
     return Trained(cmd, rc, wall, error, read_metrics(run_dir))
 
 
+def refuse_taken(parser, *run_dirs: Path) -> None:
+    """Exit with a usage error if any run dir exists: run.py would refuse each one only after
+    its compile, so a stale --out-dir is caught here, before anything runs."""
+    taken = [str(d) for d in run_dirs if d.exists()]
+    if taken:
+        parser.error(f"{', '.join(taken)} already hold runs: pick a new --out-dir")
+
+
 def read_metrics(run_dir: Path) -> list[dict]:
     """The records of RUN_DIR/metrics.jsonl ([] if the run wrote none)."""
     path = run_dir / "metrics.jsonl"

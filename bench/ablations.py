@@ -20,7 +20,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from _trainer import train
+from _trainer import refuse_taken, train
 
 # name: flags that make the variant (everything else identical)
 VARIANTS: dict[str, list[str]] = {
@@ -48,9 +48,7 @@ def main() -> int:
     p.add_argument("--out-dir", type=Path, default=Path("ablations"))
     p.add_argument("--timeout-s", type=float, default=None, help="per variant")
     a = p.parse_args()
-    taken = [str(a.out_dir / v) for v in a.variants if (a.out_dir / v).exists()]
-    if taken:  # run.py would refuse to write over them, variant by variant, after each compile
-        p.error(f"{', '.join(taken)} already hold runs: pick a new --out-dir")
+    refuse_taken(p, *(a.out_dir / v for v in a.variants))
     a.out_dir.mkdir(parents=True, exist_ok=True)
     eval_every = a.eval_every or max(a.total_steps // 20, 1)
     rows = []

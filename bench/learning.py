@@ -27,7 +27,7 @@ import sys
 import time
 from pathlib import Path
 
-from _trainer import train
+from _trainer import refuse_taken, train
 
 HERE = Path(__file__).resolve().parent
 
@@ -134,8 +134,8 @@ def main() -> int:
     if a.child:
         child_brax(a.child, a)
         return 0
-    if "ours" in a.trainers and (a.out_dir / "ours").exists():
-        p.error(f"{a.out_dir / 'ours'} already exists: pick a new --out-dir")
+    if "ours" in a.trainers:
+        refuse_taken(p, a.out_dir / "ours")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     curves = {}
