@@ -368,7 +368,8 @@ class Progress:
     from ``info`` keep their last seen value (eval returns arrive only every few chunks).
     The ETA uses the average env-step rate measured since the first update (so it includes
     eval pauses and excludes the first chunk's compile), falling back to the reported
-    ``env_steps_per_s`` until two updates have been seen.
+    ``env_steps_per_s`` until two updates have been seen. With ``time_limit_s`` (a run under
+    ``--max-minutes``) the ETA is the sooner of the step count's and the time limit's end.
     """
 
     def __init__(
@@ -381,8 +382,10 @@ class Progress:
         print_every_s: float = 10.0,
         console: Console | None = None,
         clock: Callable[[], float] = time.monotonic,
+        time_limit_s: float | None = None,
     ) -> None:
         self.total_steps = int(total_steps)
+        self._deadline = None if time_limit_s is None else clock() + float(time_limit_s)
         self.enabled = enabled
         self.interactive = _stdout_is_tty() if interactive is None else interactive
         self.print_every_s = float(print_every_s)
@@ -489,9 +492,11 @@ class Progress:
                 rate = (self._steps - s0) / (now - t0)
         if rate is None:
             rate = self._latest.get("env_steps_per_s")
+        by_time = None if self._deadline is None else max(self._deadline - now, 0.0)
         if rate is None or not math.isfinite(rate) or rate <= 0:
-            return None
-        return remaining / rate
+            return by_time
+        by_steps = remaining / rate
+        return by_steps if by_time is None else min(by_steps, by_time)
 
     def _format(self, now: float) -> str:
         g = self._latest.get

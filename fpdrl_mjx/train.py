@@ -207,7 +207,12 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
         else _NoWriter()
     )
     total = cfg.num_chunks() * cfg.steps_per_chunk()
-    progress = Progress(total, start_steps=start, enabled=not quiet)
+    progress = Progress(
+        total,
+        start_steps=start,
+        enabled=not quiet,
+        time_limit_s=None if cfg.max_minutes is None else 60 * cfg.max_minutes,
+    )
     progress.compile_done(compile_s)
     say(
         f"{cfg.env} ({cfg.physics} physics): obs {env.obs_size}, act {env.action_size} | "

@@ -215,6 +215,26 @@ def test_progress_plain_lines_are_throttled(capsys: pytest.CaptureFixture[str]) 
     assert capsys.readouterr().out == ""
 
 
+def test_progress_eta_under_a_time_limit(capsys: pytest.CaptureFixture[str]) -> None:
+    # 100 steps/s with 900 steps left is 9 s by the step count; a 5 s time limit set at t = 0
+    # ends the run first (at t = 4: 1 s left), and the step count wins once it is the sooner.
+    clock = FakeClock()
+    p = Progress(1000, interactive=False, print_every_s=0.0, clock=clock, time_limit_s=5.0)
+    p.update(0, {})
+    clock.t = 1.0
+    p.update(100, {})
+    assert p.line().endswith("ETA 0:00:04")
+    clock.t = 4.0
+    p.update(400, {})
+    assert p.line().endswith("ETA 0:00:01")
+    q = Progress(1000, interactive=False, clock=clock, time_limit_s=600.0)
+    q.update(0, {})
+    clock.t = 5.0
+    q.update(900, {})  # 900 steps in 1 s: 100 left take 0.1 s
+    assert q.line().endswith("ETA 0:00:00")
+    capsys.readouterr()
+
+
 def test_progress_final_step_always_prints(capsys: pytest.CaptureFixture[str]) -> None:
     clock = FakeClock()
     with Progress(200, interactive=False, clock=clock) as p:
