@@ -66,27 +66,42 @@ def probe(name: str, d: int, a: argparse.Namespace) -> dict:
     w = 0.8 * jax.random.normal(jax.random.PRNGKey(7), (OBS_DIM, d))
     q = lambda s, act: -Q_SCALE * jnp.sum(jnp.square(act - 0.8 * jnp.tanh(s @ w)), -1)
     params = actor.init(jax.random.PRNGKey(a.seed), jnp.zeros((1, OBS_DIM)))
-    opt = optax.adam(a.lr)
+    opt, alpha_opt = optax.adam(a.lr), optax.adam(a.alpha_lr)
+    auto = a.auto_alpha != "off"
 
-    def loss(p, key):
+    def loss(p, log_alpha, key):
         k_s, k_a = jax.random.split(key)
         s = jax.random.normal(k_s, (a.batch_size, OBS_DIM))
         act, logp = actor.sample(p, s, k_a)
-        return jnp.mean(ALPHA * logp - q(s, act)), -jnp.mean(q(s, act))
+        alpha = jnp.exp(log_alpha) if auto else ALPHA
+        if a.auto_alpha == "true":  # the temperature sees the sampler's exact density
+            logp_alpha = actor.sample_exact(p, s, k_a)[1]
+        else:
+            logp_alpha = logp
+        return jnp.mean(alpha * logp - q(s, act)), jax.lax.stop_gradient(logp_alpha)
 
     @jax.jit
-    def step(p, o, key):
-        (value, neg_q), g = jax.value_and_grad(loss, has_aux=True)(p, key)
+    def step(p, o, log_alpha, ao, key):
+        alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
+        (value, logp_alpha), g = jax.value_and_grad(loss, has_aux=True)(p, log_alpha, key)
         upd, o = opt.update(g, o, p)
-        return optax.apply_updates(p, upd), o, value, neg_q
+        # SAC's temperature loss -alpha (log pi + H_target), H_target = -d, as the trainer's.
+        al_grad = jax.grad(lambda la: -jnp.exp(la) * jnp.mean(logp_alpha - d))(log_alpha)
+        al_upd, ao = alpha_opt.update(al_grad, ao, log_alpha)
+        log_alpha = optax.apply_updates(log_alpha, al_upd) if auto else log_alpha
+        return optax.apply_updates(p, upd), o, log_alpha, ao, value, alpha
 
-    opt_state, key, curve = opt.init(params), jax.random.PRNGKey(a.seed + 1), {}
+    log_alpha = jnp.log(jnp.float32(ALPHA if not auto else a.init_alpha))
+    opt_state, alpha_state = opt.init(params), alpha_opt.init(log_alpha)
+    key, curve, alphas = jax.random.PRNGKey(a.seed + 1), {}, {}
     t0 = time.perf_counter()
     for i in range(1, a.steps + 1):
         key, k = jax.random.split(key)
-        params, opt_state, value, _ = step(params, opt_state, k)
+        params, opt_state, log_alpha, alpha_state, value, alpha = step(
+            params, opt_state, log_alpha, alpha_state, k
+        )
         if i in a.marks or i == a.steps:
-            curve[i] = float(value)
+            curve[i], alphas[i] = float(value), float(alpha)
     wall = time.perf_counter() - t0
     s = jax.random.normal(jax.random.PRNGKey(5), (4096, OBS_DIM))  # states not trained on
     act, logp = jax.jit(actor.sample)(params, s, jax.random.PRNGKey(6))
@@ -94,8 +109,8 @@ def probe(name: str, d: int, a: argparse.Namespace) -> dict:
     logp_true = jax.jit(actor.sample_exact)(params, s, jax.random.PRNGKey(6))[1]
     h_used, h_true = -float(jnp.mean(logp)), -float(jnp.mean(logp_true))
     neg_q = -float(jnp.mean(q(s, act)))
-    return {"variant": name, "d": d, "loss": curve, "neg_q": neg_q, "wall_s": wall,
-            "entropy_used": h_used, "entropy_true": h_true,
+    return {"variant": name, "d": d, "loss": curve, "alpha": alphas, "neg_q": neg_q,
+            "wall_s": wall, "entropy_used": h_used, "entropy_true": h_true,
             "loss_true": neg_q - ALPHA * h_true}  # fmt: skip
 
 
@@ -111,6 +126,13 @@ def main() -> int:
     p.add_argument("--d-model", type=int, default=32, help="the smoke preset's velocity net")
     p.add_argument("--num-layers", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--auto-alpha", choices=["off", "estimate", "true"], default="off",
+        help="tune the temperature towards entropy -d (SAC's rule) on the log pi the loss uses "
+        "(estimate) or on the sampler's exact density (true), instead of alpha fixed at 0.05",
+    )  # fmt: skip
+    p.add_argument("--init-alpha", type=float, default=1.0)
+    p.add_argument("--alpha-lr", type=float, default=3e-3)
     p.add_argument("--out", type=Path, default=Path("actor_probe.json"))
     a = p.parse_args()
     rows = []
@@ -122,6 +144,16 @@ def main() -> int:
                   f"true {r['entropy_true']:.2f}  ({r['wall_s']:.0f} s)", flush=True)  # fmt: skip
     a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows}, indent=1))
     marks = sorted(rows[0]["loss"], key=int)
+    if a.auto_alpha != "off":  # the temperature's path and where the entropy ended
+        print(f"\nalpha tuned to entropy -d on the {a.auto_alpha} log pi; alpha at step "
+              f"{' / '.join(map(str, marks))}")  # fmt: skip
+        print("| d | actor | alpha | final E[-Q] | entropy used / true (target -d) |")
+        print("| --- | --- | --- | --- | --- |")
+        for r in rows:
+            al = " / ".join(f"{r['alpha'][m]:.4f}" for m in marks)
+            h = f"{r['entropy_used']:.2f} / {r['entropy_true']:.2f}"
+            print(f"| {r['d']} | {r['variant']} | {al} | {r['neg_q']:.3f} | {h} |")
+        return 0
     print(f"\nloss E[alpha log pi - Q] at step {' / '.join(map(str, marks))} (alpha {ALPHA})")
     print("| d | actor | training loss | final E[-Q] | entropy used / true | true final loss |")
     print("| --- | --- | --- | --- | --- | --- |")
