@@ -17,7 +17,6 @@ ACTORS = ("flow", "gaussian")
 CRITICS = ("quantile", "mean")
 TRACES = ("auto", "exact", "hutchinson", "logdet")
 MATMUL_DTYPES = ("float32", "bfloat16")
-ALPHA_ENTROPIES = ("estimate", "true")
 
 
 class ConfigError(ValueError):
@@ -89,12 +88,6 @@ class Config:
     """Initial temperature (SAC's and Brax's start; see BENCHMARKS.md for 0.1 against 1.0)."""
     target_entropy: float | None = None
     """Target entropy of the temperature tuning; default -|A|."""
-    alpha_entropy: Literal["estimate", "true"] = "estimate"
-    """Which log pi tunes the temperature: `estimate`, the one the losses use (the paper's; for
-    the flow, its trace), or `true`, the sampler's exact density (each Euler step's log|det|, as
-    --trace logdet) at up to 256 rows of each batch. Once the flow learns, the trace can
-    overstate the entropy by tens of nats (BENCHMARKS.md), and the temperature then never sees
-    the policy collapse. Makes no difference where log pi is exact already (Gaussian, logdet)."""
     max_grad_norm: float | None = None
     """Clip each network's gradient to this global norm (off when unset)."""
 
@@ -257,11 +250,6 @@ def validate(
     need(cfg.actor in ACTORS, "actor", "one of " + ", ".join(ACTORS))
     need(cfg.critic in CRITICS, "critic", "one of " + ", ".join(CRITICS))
     need(cfg.trace in TRACES, "trace", "one of " + ", ".join(TRACES))
-    need(
-        cfg.alpha_entropy in ALPHA_ENTROPIES,
-        "alpha_entropy",
-        "one of " + ", ".join(ALPHA_ENTROPIES),
-    )
     need(cfg.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", "one of " + ", ".join(MATMUL_DTYPES))
     for f in ("num_envs", "total_steps", "episode_length", "buffer_size", "batch_size"):
         need(getattr(cfg, f) > 0, f, "an integer > 0")

@@ -30,7 +30,6 @@ from fpdrl_mjx import buffer as replay
 from fpdrl_mjx import losses, normalizer, parallel
 from fpdrl_mjx.config import Config
 from fpdrl_mjx.networks import Actor, Critic, make_critic, make_flow_actor, make_gaussian_actor
-from fpdrl_mjx.networks.flow import resolve_trace
 from fpdrl_mjx.parallel import AXIS
 from fpdrl_mjx.types import LearnerState, NormState, TrainState, Transition
 
@@ -43,7 +42,7 @@ UPDATE_KEYS = (
 )  # fmt: skip
 
 
-DIAGNOSTIC_ROWS = 256  # states per device for `entropy_true` and for --alpha-entropy true
+DIAGNOSTIC_ROWS = 256  # states per device for the once-a-chunk `entropy_true`
 
 
 def make_actor(cfg: Config, action_size: int) -> Actor:
@@ -113,13 +112,6 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     alpha_tx = optax.adam(cfg.alpha_lr)
     distributional = cfg.critic == "quantile"
     target_entropy = cfg.target_entropy_for(act_size)
-    # --alpha-entropy true: the temperature follows the sampler's exact density, where the
-    # losses' log pi is only an estimate of it (the flow's trace modes).
-    alpha_on_exact = (
-        cfg.alpha_entropy == "true"
-        and cfg.actor == "flow"
-        and resolve_trace(cfg.trace, act_size, cfg.auto_exact_max_dim) != "logdet"
-    )
     start_iters = cfg.learning_starts_iters()
     trace_counts = {"init": 0, "train_chunk": 0}
 
@@ -209,15 +201,8 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
             a_grad = total(a_grad)
             a_updates, actor_opt = actor_tx.update(a_grad, ls.actor_opt, ls.actor)
             actor_params = optax.apply_updates(ls.actor, a_updates)
-            if alpha_on_exact:  # the same rows' actions (same keys), their exact log pi
-                rows = min(DIAGNOSTIC_ROWS, obs.shape[0])
-                _, al_logp = actor.sample_exact(ls.actor, obs[:rows], batch_keys(k_pi)[:rows])
-                al_valid = valid[:rows]
-                al_count = total(jnp.sum(al_valid))
-            else:
-                al_logp, al_valid, al_count = logp, valid, count
             al_loss, al_grad = jax.value_and_grad(losses.alpha_loss)(
-                ls.log_alpha, al_logp, target_entropy, al_valid, al_count
+                ls.log_alpha, logp, target_entropy, valid, count
             )
             al_grad = total(al_grad)
             al_updates, alpha_opt = alpha_tx.update(al_grad, ls.alpha_opt, ls.log_alpha)

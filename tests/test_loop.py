@@ -71,33 +71,6 @@ def test_state_types_stable_and_one_trace(point_programs):
     )
 
 
-def test_alpha_entropy_true_tunes_the_temperature_on_the_exact_density():
-    # With the actor frozen (lr 0) the data, the batches and the keys do not depend on the
-    # critic, and the temperature's updates depend only on the log pi they are fed. So tuning
-    # it on the exact density while the losses use the trace must give the same alpha, step by
-    # step, as a run whose losses use the exact density itself (--trace logdet); and a run on
-    # the trace alone must not (the trace of a trained flow is not its density).
-    def alphas(**kw):
-        cfg = tiny(actor_lr=0.0, alpha_lr=3e-2, **kw)
-        env = envs.make(cfg.env, episode_length=cfg.episode_length)
-        progs = loop.build(cfg, env)
-        state = progs.init(jax.random.PRNGKey(0))
-        # A flow far from the identity, so that trace and log-det differ: scale its weights up.
-        actor = jax.tree.map(lambda x: 6.0 * x, state.learner.actor)
-        state = state.replace(learner=state.learner.replace(actor=actor))
-        out = []
-        for _ in range(3):
-            state, _ = progs.train_chunk(state)
-            out.append(float(np.exp(state.learner.log_alpha)))
-        return np.array(out)
-
-    on_true = alphas(trace="exact", alpha_entropy="true")
-    logdet = alphas(trace="logdet", alpha_entropy="estimate")
-    trace_only = alphas(trace="exact", alpha_entropy="estimate")
-    np.testing.assert_allclose(on_true, logdet, rtol=1e-5)
-    assert not np.allclose(on_true, trace_only, rtol=1e-3)  # seen: alpha 1.218 vs 1.041
-
-
 def test_same_seed_same_run_other_seed_differs(point_programs):
     cfg, env, progs = point_programs
     runs = []
