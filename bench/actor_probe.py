@@ -12,6 +12,10 @@ optimised against a density that is not its sampler's, and only the true loss co
 
     python bench/actor_probe.py --dims 1 6 --out probe.json
 
+With `--auto-alpha estimate|true` the temperature is not fixed but tuned by SAC's rule towards
+entropy -d, on the log pi the loss uses (as the trainer does) or on the sampler's exact density,
+starting at `--init-alpha`; the table then shows alpha's path and where the entropies ended.
+
 Variants: `gaussian` (the SAC actor), `flow` (our velocity Transformer, `--trace` as given),
 `flow-logdet`, and `flow-before[-logdet]` (the network as it was before 2026-12-15: a LayerNorm
 in front of the head, the state reaching the action token only through attention), which is

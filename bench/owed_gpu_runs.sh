@@ -53,4 +53,10 @@ case "${1:-1}" in
   9)  # issue 4: XLA's memory account of the compiled train_chunk at three sizes
       timeout 400 python bench/memory.py --sizes 256 2048 8192 --compile --out "$OUT"/memory.json \
         -- --env ant 2>&1 | grep -v -iE "warn|warp" | tail -6 ;;
+  10) # the flow's log-prob on ant: the paper's trace (Hutchinson at d = 8) against the exact
+      # per-step log|det| (~3x the actor's cost), one seed each: whole-loop speed, returns, and
+      # whether entropy_true stays near the target with logdet (BENCHMARKS.md, the probe's finding 6)
+      timeout 590 python bench/parity.py --env ant --num-envs 2048 --total-steps 1572864 --seeds 1 \
+        --flag trace --values hutchinson logdet --extra "--eval-every 524288" \
+        --out "$OUT"/trace_ant.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
 esac
