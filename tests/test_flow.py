@@ -15,6 +15,7 @@ from fpdrl_mjx.networks.flow import (
     flow_sample_and_logprob,
     make_flow_actor,
     resolve_trace,
+    sinusoidal_time_features,
     tanh_squash,
 )
 
@@ -295,6 +296,34 @@ def test_auto_trace_dispatch(d, resolved):
     lp_auto, lp_explicit, lp_other = run(params)
     np.testing.assert_allclose(lp_auto, lp_explicit, rtol=1e-6)
     assert not np.allclose(lp_auto, lp_other, rtol=1e-4)
+
+
+def test_last_block_computes_only_the_action_token_yet_gives_the_same_velocity():
+    # The last block skips the other tokens' queries and MLP; the velocity must be what the
+    # full Transformer (every block on every token, then token 0) gives, in value and gradient.
+    class FullBlocks(FlowVelocityNet):
+        def velocity(self, t, a, s_tok):
+            a_tok = self.action_embed(a)
+            t_tok = self.time_embed(sinusoidal_time_features(t, self.time_features))
+            x = jnp.stack([a_tok + t_tok + s_tok, t_tok, s_tok], axis=0) + self.token_embed
+            for block in self.blocks:
+                x = block(x)
+            return self.head(x[0]) + self.head_sat(self.final_ln(x[0]))
+
+    kw = dict(action_dim=3, d_model=16, num_layers=2, num_heads=2, out_init_scale=1.0)
+    net, full = FlowVelocityNet(**kw), FullBlocks(**kw)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
+    obs, a, t = jax.random.normal(k1, (5,)), jax.random.normal(k2, (3,)), jnp.float32(0.25)
+    params = net.init(k3, t, a, obs)
+    s_tok = net.apply(params, obs, method="encode_state")
+    v = lambda m, p, a: m.apply(p, t, a, s_tok, method="velocity")
+    np.testing.assert_allclose(v(net, params, a), v(full, params, a), rtol=1e-5, atol=1e-6)
+    assert float(jnp.max(jnp.abs(v(net, params, a)))) > 0.1  # a field that is not ~0
+    jac = lambda m: jax.jacfwd(lambda a: v(m, params, a))(a)
+    np.testing.assert_allclose(jac(net), jac(full), rtol=1e-4, atol=1e-6)
+    g = lambda m: jax.grad(lambda p: jnp.sum(v(m, p, a) ** 2))(params)
+    for x, y in zip(jax.tree.leaves(g(net)), jax.tree.leaves(g(full)), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6)
 
 
 def test_mode_is_zero_noise_flow():

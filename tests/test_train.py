@@ -106,7 +106,9 @@ def test_learns_inverted_pendulum(tmp_path):
     """`--preset smoke` with a small velocity Transformer: a random policy scores ~7.
 
     4000 env steps of this tiny setting learn noisily: evals every 800 steps were, for seed 0,
-    28.8 / 30.5 / 39.2 / 47.5 / 75.8 (init alpha 1.0, the two-headed velocity net, 2026-12-15;
+    29.2 / 56.8 / 25.5 / 45.5 / 127.0 (2026-12-16: the same net, its last block computing only
+    the action token, equal up to float rounding), 28.8 / 30.5 / 39.2 / 47.5 / 75.8 (init alpha
+    1.0, the two-headed velocity net, 2026-12-15;
     31.8 / 48.2 / 85.2 / 9.5 / 31.2 with the net before, 3.0 / 20.8 / 21.5 / 15.2 / 21.0 at init
     alpha 0.1); the test asks for the mean of the last two evals to be over twice random's."""
     smoke = preset_for("inverted_pendulum", "smoke")

@@ -215,7 +215,13 @@ def sinusoidal_time_features(
 
 
 class _TransformerBlock(nn.Module):
-    """Pre-LayerNorm block: x + MHSA(LN(x)), then x + MLP(LN(x)) with GELU; x[..., T, d_model]."""
+    """Pre-LayerNorm block: x + MHSA(LN(x)), then x + MLP(LN(x)) with GELU; x[..., T, d_model].
+
+    `first_only=True` returns only token 0's output [..., 1, d_model], the same numbers as
+    `block(x)[..., :1, :]`: token 0 still attends to every token, but the other tokens' queries,
+    attention outputs and MLP, which nothing downstream reads after the last block, are not
+    computed (XLA does not drop them itself: the full last block cost the velocity ~27% more
+    FLOPs by XLA's cost analysis)."""
 
     d_model: int
     num_heads: int
@@ -223,9 +229,13 @@ class _TransformerBlock(nn.Module):
     dtype: Any = jnp.float32  # matmul dtype; parameters, norms and the residual stay float32
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, first_only: bool = False) -> jax.Array:
         h = nn.LayerNorm()(x)
-        x = x + nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype)(h)
+        attn = nn.MultiHeadDotProductAttention(num_heads=self.num_heads, dtype=self.dtype)
+        if first_only:
+            x = x[..., :1, :] + attn(h[..., :1, :], h)  # queries of token 0; keys of all
+        else:
+            x = x + attn(h)
         h = nn.LayerNorm()(x)
         h = nn.Dense(self.mlp_ratio * self.d_model, dtype=self.dtype)(h)
         h = nn.Dense(self.d_model, dtype=self.dtype)(nn.gelu(h))
@@ -304,8 +314,9 @@ class FlowVelocityNet(nn.Module):
         t_tok = self.time_embed(sinusoidal_time_features(t, self.time_features))  # [d_model]
         # The action token carries the time and state too (see the class docstring).
         x = jnp.stack([a_tok + t_tok + s_tok, t_tok, s_tok], axis=0) + self.token_embed
-        for block in self.blocks:  # x [3, d_model]
-            x = block(x)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):  # x [3, d_model]; the last block: [1, d_model]
+            x = block(x, first_only=i == last)  # only the action token's output is read
         v = self.head(x[0]) + self.head_sat(self.final_ln(x[0]))
         return v.astype(a.dtype)  # the action token's residual stream -> [d]
 
