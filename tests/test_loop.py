@@ -85,16 +85,18 @@ def test_same_seed_same_run_other_seed_differs(point_programs):
     assert progs.trace_counts["train_chunk"] == 1  # reusing the program across seeds
 
 
-def test_random_actions_until_learning_starts():
-    cfg = tiny(learning_starts=10_000, total_steps=10_000)
-    env = envs.make(cfg.env, episode_length=cfg.episode_length)
-    progs = loop.build(cfg, env)
+def test_random_actions_until_learning_starts(point_programs):
+    # learning_starts is the first chunk's 16 iterations (64 env steps): all of them act at
+    # random, and only the last, once its insert fills the buffer to 64, updates (the same
+    # program as the other tests: no compile of its own).
+    cfg, env, progs = point_programs
+    assert cfg.learning_starts == cfg.steps_per_chunk()
     s0 = progs.init(jax.random.PRNGKey(0))
-    before = jax.tree.map(np.asarray, s0.learner)
     s1, m = progs.train_chunk(s0)
-    assert float(m["learning_iters"]) == 0
-    assert leaves_equal(before, s1.learner)  # no update before learning_starts
+    assert float(m["learning_iters"]) == 1
+    assert int(s1.learner.num_updates) == cfg.updates_per_step  # none before learning_starts
     acts = np.asarray(s1.buffer.data.action[:, : int(s1.buffer.size)])
+    assert acts.size == cfg.learning_starts * env.action_size
     assert acts.min() < -0.8 and acts.max() > 0.8  # uniform in [-1, 1]
 
 
