@@ -38,8 +38,14 @@ def run(a: argparse.Namespace, tmp: Path, value: str) -> dict:
     for s in sorted({x.get("seed", 0) for x in t.records}):
         per_seed.append(paper_metric([x for x in t.records if x.get("seed", 0) == s]))
     mean, std = mean_std(per_seed)
+    # The last chunk's temperature and entropies (the last seed's; the losses' estimate and the
+    # true one): where the flag is the trace mode, whether the two part is half the answer.
+    last = t.records[-1] if t.records else {}
+    final = {k: last[k] for k in ("alpha", "entropy", "entropy_true") if k in last}
     return {"value": value, "per_seed": per_seed, "mean": mean, "std": std,
-            "env_steps_per_s": steady_env_steps_per_s(t.records)}  # fmt: skip
+            "env_steps_per_s": steady_env_steps_per_s(t.records), "final": final,
+            "curve": [(x["env_steps"], x["eval_return"]) for x in t.records
+                      if "eval_return" in x and x.get("seed", 0) == 0]}  # fmt: skip
 
 
 def main() -> int:
@@ -65,7 +71,8 @@ def main() -> int:
         seeds = " ".join(f"{v:.1f}" for v in r["per_seed"])
         std = f" +- {r['std']:.1f}" if r["std"] is not None else ""
         sps = f"{r['env_steps_per_s']:,.0f}" if r["env_steps_per_s"] else "-"
-        print(f"{r['value']:{w}} {r['mean']:.1f}{std}  (seeds {seeds})  {sps} env-steps/s")
+        fin = " ".join(f"{k} {v:.3g}" for k, v in r["final"].items())
+        print(f"{r['value']:{w}} {r['mean']:.1f}{std}  (seeds {seeds})  {sps} env-steps/s  {fin}")
     return 0
 
 
