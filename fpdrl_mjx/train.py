@@ -20,6 +20,7 @@ from fpdrl_mjx import __version__, evaluate, loop, parallel
 from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.config import Config, ConfigError, validate
 from fpdrl_mjx.logger import MetricsWriter, Progress, log_line
+from fpdrl_mjx.networks.flow import resolve_trace
 
 # Metrics that measure time, not learning: they differ between otherwise identical runs.
 TIMING_KEYS = (
@@ -122,6 +123,27 @@ def per_seed(cfg: Config, tree: dict[str, Any]) -> list[dict[str, Any]]:
 def make_eval_fn(cfg: Config, env: Any, programs: loop.Programs) -> Any:
     fn = evaluate.make_evaluate(env, max(cfg.eval_episodes, 1), eval_policy(cfg, programs))
     return fn if cfg.num_seeds == 1 else jax.jit(jax.vmap(fn, axis_name=SEED_AXIS))
+
+
+ENTROPY_GAP_NATS = 5.0  # the gap between `entropy` and `entropy_true` that gets a note
+
+
+def entropy_gap_note(record: dict[str, Any]) -> str | None:
+    """A one-line note when the entropy the losses use and the sampler's true entropy (both in a
+    chunk's record) differ by more than ENTROPY_GAP_NATS, else None. The temperature follows the
+    former, so such a gap means it no longer holds the policy's real entropy (README: "A note on
+    the flow's log-probability")."""
+    h, h_true = record.get("entropy"), record.get("entropy_true")
+    if h is None or h_true is None or not (np.isfinite(h) and np.isfinite(h_true)):
+        return None
+    if abs(h - h_true) <= ENTROPY_GAP_NATS:
+        return None
+    side = "above" if h > h_true else "below"
+    return (
+        f"note: the entropy the losses use ({h:.1f} nats) is {abs(h - h_true):.1f} nats {side} the "
+        f"policy's true entropy ({h_true:.1f}); the temperature follows the former, --trace logdet "
+        "makes them one (README: a note on the flow's log-probability)"
+    )
 
 
 def next_multiple(every: int, after: int) -> int | None:
@@ -228,6 +250,12 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     next_ckpt = next_multiple(cfg.checkpoint_every, start)
     env_steps = start
     chunks_done = 0
+    # Only a flow with a trace mode has a log pi that is an estimate of the true one (Gaussian
+    # and logdet ones differ from entropy_true only by where the states come from).
+    traced_logp = cfg.actor == "flow" and (
+        resolve_trace(cfg.trace, env.action_size, cfg.auto_exact_max_dim) != "logdet"
+    )
+    gap_noted = False
     t_start = time.perf_counter()
     try:
         with StopFlag() as stop:
@@ -289,6 +317,10 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
                         "alpha": shown["alpha"],
                     },
                 )
+                note = entropy_gap_note(shown) if traced_logp and not gap_noted else None
+                if note is not None:  # once a run: the per-chunk numbers are in metrics.jsonl
+                    progress.log_line(note)
+                    gap_noted = True
                 if last or stopping or (next_ckpt is not None and env_steps >= next_ckpt):
                     ckpt.save(env_steps, state, config=cfg.to_dict())
                     next_ckpt = next_multiple(cfg.checkpoint_every, env_steps)

@@ -138,6 +138,19 @@ def test_learns_inverted_pendulum(tmp_path):
 # ------------------------------------------------------------------------------------- resume
 
 
+def test_entropy_gap_note():
+    # Silent while the estimate and the true entropy agree, or before there is one (nan).
+    assert train.entropy_gap_note({"entropy": 1.5, "entropy_true": -3.4}) is None
+    assert train.entropy_gap_note({"entropy": float("nan"), "entropy_true": 1.0}) is None
+    assert train.entropy_gap_note({"alpha": 0.1}) is None
+    note = train.entropy_gap_note({"entropy": 11.9, "entropy_true": -18.3})  # ant, H200
+    assert note is not None and "\n" not in note
+    assert "(11.9 nats) is 30.2 nats above the policy's true entropy (-18.3)" in note
+    assert "--trace logdet" in note
+    low = train.entropy_gap_note({"entropy": -10.0, "entropy_true": -2.0})
+    assert low is not None and "8.0 nats below" in low
+
+
 def test_resume_is_bit_for_bit(run_a, tmp_path):
     cfg_a, a = run_a
     cfg_b = dataclasses.replace(cfg_a, run_dir=str(tmp_path / "b"))
