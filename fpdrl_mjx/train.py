@@ -20,7 +20,6 @@ from fpdrl_mjx import __version__, evaluate, loop, parallel
 from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.config import Config, ConfigError, validate
 from fpdrl_mjx.logger import MetricsWriter, Progress, log_line
-from fpdrl_mjx.networks.flow import resolve_trace
 
 # Metrics that measure time, not learning: they differ between otherwise identical runs.
 TIMING_KEYS = (
@@ -250,11 +249,9 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     next_ckpt = next_multiple(cfg.checkpoint_every, start)
     env_steps = start
     chunks_done = 0
-    # Only a flow with a trace mode has a log pi that is an estimate of the true one (Gaussian
-    # and logdet ones differ from entropy_true only by where the states come from).
-    traced_logp = cfg.actor == "flow" and (
-        resolve_trace(cfg.trace, env.action_size, cfg.auto_exact_max_dim) != "logdet"
-    )
+    # Only an estimated log pi (the flow's trace modes) can part from the true one; an exact one
+    # differs from entropy_true only by where the states come from.
+    traced_logp = not programs.actor.exact_log_prob
     gap_noted = False
     t_start = time.perf_counter()
     try:

@@ -46,6 +46,9 @@ class Actor(NamedTuple):
     # of the sampler, whatever estimate `sample` uses: the flow's per-step log|det(I + dt J)|.
     # A diagnostic (the trainer logs its entropy as `entropy_true`), not used by the losses.
     sample_exact: Callable[[Params, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+    # Whether `sample`'s log_prob already is that exact density (Gaussian; flow with "logdet"),
+    # not an estimate of it (the flow's trace modes).
+    exact_log_prob: bool
 
 
 def row_keys(key: jax.Array, batch: int) -> jax.Array:
@@ -409,5 +412,9 @@ def flow_actor(
 
     # init is jitted: eager Flax init dispatches op by op and takes seconds on CPU.
     return Actor(
-        init=jax.jit(init), sample=sampler(trace), mode=mode, sample_exact=sampler("logdet")
+        init=jax.jit(init),
+        sample=sampler(trace),
+        mode=mode,
+        sample_exact=sampler("logdet"),
+        exact_log_prob=trace == "logdet",
     )

@@ -73,4 +73,6 @@ def make_gaussian_actor(
         return jnp.tanh(mean)
 
     # init is jitted: eager Flax init dispatches op by op and is slow on CPU.
-    return Actor(init=jax.jit(init), sample=sample, mode=mode, sample_exact=sample)  # exact already
+    return Actor(
+        init=jax.jit(init), sample=sample, mode=mode, sample_exact=sample, exact_log_prob=True
+    )
