@@ -232,7 +232,8 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
         total,
         start_steps=start,
         enabled=not quiet,
-        time_limit_s=None if cfg.max_minutes is None else 60 * cfg.max_minutes,
+        # --max-minutes counts from t0 (init + compile included); this much of it is left.
+        time_limit_s=None if cfg.max_minutes is None else 60 * cfg.max_minutes - compile_s,
     )
     progress.compile_done(compile_s)
     say(
@@ -253,7 +254,6 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
     # differs from entropy_true only by where the states come from.
     traced_logp = not programs.actor.exact_log_prob
     gap_noted = False
-    t_start = time.perf_counter()
     try:
         with StopFlag() as stop:
             for _ in range(start // cfg.steps_per_chunk(), cfg.num_chunks()):
@@ -287,7 +287,7 @@ def train(cfg: Config, *, quiet: bool = False, stop_after_chunks: int | None = N
                     for seed, m in zip(seeds(cfg), ms, strict=True)
                 ]
                 out_of_time = cfg.max_minutes is not None and (
-                    time.perf_counter() - t_start > 60 * cfg.max_minutes
+                    time.perf_counter() - t0 > 60 * cfg.max_minutes
                 )
                 last = env_steps >= total or out_of_time
                 stopping = stop.signal is not None or chunks_done == stop_after_chunks

@@ -172,6 +172,17 @@ def test_resume_is_bit_for_bit(run_a, tmp_path):
     assert steps_on_disk(cfg_b.run_dir) == [2 * CHUNK, 3 * CHUNK, 6 * CHUNK]
 
 
+def test_max_minutes_stops_after_the_chunk_past_the_budget(run_a, tmp_path):
+    """The budget counts init and compile (here alone past it): one chunk, then eval + save."""
+    cfg = dataclasses.replace(run_a[0], run_dir=str(tmp_path / "m"), max_minutes=1e-6)
+    r = train.train(cfg, quiet=True)
+    assert r.interrupted and int(r.state.env_steps) == CHUNK
+    recs = read_metrics(cfg.run_dir)
+    assert [x["env_steps"] for x in recs] == [CHUNK] and "eval_return" in recs[0]
+    assert recs[0]["wall_time_s"] >= recs[0]["compile_s"]
+    assert steps_on_disk(cfg.run_dir) == [CHUNK]
+
+
 # ------------------------------------------------------------------------------------- eval
 
 
