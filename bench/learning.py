@@ -3,8 +3,10 @@
 Each trainer runs in its own process for `--minutes` (compile included: that is what a user
 waits for; clocks start before init and compile, after imports), logging (wall seconds, env
 steps, eval return) as it goes; one still running at the budget is stopped and keeps its log.
-One PNG with the three curves, a JSON of all points, and a table of the best return reached by
-2, 5, 8 and 10 minutes.
+One PNG with the three curves, a JSON of all points (rewritten after each trainer, so a call cut
+short keeps what finished), and a table of the best return reached by 2, 5, 8 and 10 minutes.
+The trainers can run in separate calls (`--trainers brax_sac`) and be put together after with
+`--merge a/learning.json b/learning.json --trainers` (no trainer: table and plot only).
 
     python bench/learning.py --env ant --minutes 8 --out-dir $OUT/learn
     python bench/learning.py --env inverted_pendulum --minutes 1 --ours-flags "--preset smoke" \
@@ -70,7 +72,8 @@ def child_brax(algo: str, a: argparse.Namespace) -> None:
 
 
 def run_ours(a: argparse.Namespace) -> list[dict]:
-    # --max-minutes stops training; the final eval and plot follow, so allow a margin.
+    # --max-minutes counts init and compile, like the Brax children's clock; the chunk that ends
+    # past it, the final eval and the plot follow, so allow a margin.
     t = train(a.env, a.out_dir / "ours", "--seed", str(a.seed), "--max-minutes", str(a.minutes),
               *shlex.split(a.ours_flags), timeout=60 * a.minutes + 600)  # fmt: skip
     # wall_time_s counts from the start of init + compile, like Brax's clock from train() on.
@@ -121,7 +124,10 @@ def main() -> int:
     p.add_argument("--env", default="ant")
     p.add_argument("--minutes", type=float, default=8.0)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--trainers", nargs="+", default=["ours", "brax_ppo", "brax_sac"])
+    p.add_argument("--trainers", nargs="*", default=["ours", "brax_ppo", "brax_sac"],
+                   choices=["ours", "brax_ppo", "brax_sac"])  # fmt: skip
+    p.add_argument("--merge", nargs="*", type=Path, default=[],
+                   help="learning.json files of earlier calls: their curves join")  # fmt: skip
     p.add_argument("--ours-flags", default="--eval-every 2097152")
     p.add_argument("--ppo-envs", type=int, default=4096)
     p.add_argument("--ppo-steps", type=int, default=100_000_000)
@@ -139,14 +145,22 @@ def main() -> int:
     a.out_dir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     curves = {}
+    for f in a.merge:
+        try:
+            curves.update(json.loads(f.read_text())["curves"])
+        except (OSError, ValueError, KeyError) as e:
+            p.error(f"--merge {f}: not a learning.json ({e})")
+    args = {**vars(a), "out_dir": str(a.out_dir), "merge": [str(f) for f in a.merge]}
     for name in a.trainers:
         t = time.perf_counter()
         curves[name] = run_ours(a) if name == "ours" else run_brax(name, a)
-        print(f"{name}: {len(curves[name])} points in {time.perf_counter() - t:.0f} s", flush=True)
-    args = {**vars(a), "out_dir": str(a.out_dir)}
+        pts = [p for p in curves[name] if p["eval_return"] is not None]
+        last = f", last {pts[-1]['eval_return']:.1f} at {pts[-1]['wall_s']:.0f} s" if pts else ""
+        print(f"{name}: {len(pts)} points in {time.perf_counter() - t:.0f} s{last}", flush=True)
+        (a.out_dir / "learning.json").write_text(json.dumps({"args": args, "curves": curves}))
     (a.out_dir / "learning.json").write_text(json.dumps({"args": args, "curves": curves}, indent=1))
     plot(curves, a.out_dir / "learning.png", a.env)
-    marks = [m for m in (2, 5, 8, 10) if m <= a.minutes + 1e-9] or [a.minutes]
+    marks = sorted({m for m in (2, 5, 8, 10) if m < a.minutes} | {a.minutes})
     print(f"\n{a.env}: best eval return reached by each wall-clock mark (minutes)")
     print(f"{'trainer':10} " + " ".join(f"{m:>8g}" for m in marks))
     for name, pts in curves.items():

@@ -1,11 +1,11 @@
-"""Does a setting change what is learned? One flag, two values, same seeds (default: the physics
-backend, `--physics jax` vs `--physics warp`; also e.g. `--flag matmul-dtype --values float32
-bfloat16`).
+"""Does a setting change what is learned? One flag, two or more values, same seeds (default:
+the physics backend, `--physics jax` vs `--physics warp`; also e.g. `--flag matmul-dtype
+--values float32 bfloat16`).
 
-The same env, seeds (vmapped in one program: `--num-seeds`), steps and other flags for both; each
-a `run.py` process. Prints, per value, the paper's metric per seed (highest eval return in the
-last 10% of training), its mean +- std, and the whole-loop env-steps/s (median over chunks after
-the first). The values agree if the means differ by less than the seeds' spread.
+The same env, seeds (vmapped in one program: `--num-seeds`), steps and other flags for every
+value; each a `run.py` process. Prints, per value, the paper's metric per seed (highest eval
+return in the last 10% of training), its mean +- std, and the whole-loop env-steps/s (median over
+chunks after the first). The values agree if the means differ by less than the seeds' spread.
 
     python bench/parity.py --env ant --num-envs 2048 --total-steps 3145728 --out $OUT/p.json
     python bench/parity.py --env inverted_pendulum --num-envs 8 --total-steps 4000 \
@@ -55,13 +55,15 @@ def main() -> int:
     p.add_argument("--total-steps", type=int, default=3_145_728)
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--flag", default="physics", help="the run.py flag compared, without --")
-    p.add_argument("--values", nargs=2, default=["jax", "warp"])
-    p.add_argument("--extra", default="", help="flags passed to both runs (before the others)")
+    p.add_argument("--values", nargs="+", default=["jax", "warp"])
+    p.add_argument("--extra", default="", help="flags passed to every run (before the others)")
     p.add_argument("--out", type=Path, default=Path("parity.json"))
     a = p.parse_args()
+    rows: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [run(a, Path(tmp), v) for v in a.values]
-    a.out.write_text(json.dumps({"flag": a.flag, "rows": rows}, indent=1))
+        for v in a.values:  # written after each value: a call cut short keeps the ones done
+            rows.append(run(a, Path(tmp), v))
+            a.out.write_text(json.dumps({"flag": a.flag, "rows": rows}, indent=1))
     print(f"\n{a.env}, {a.num_envs} envs, {a.total_steps} steps, {a.seeds} seeds, --{a.flag}")
     w = max(len(v) for v in a.values)
     for r in rows:
