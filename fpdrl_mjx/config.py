@@ -143,7 +143,8 @@ class Config:
 
     # --- run control (not part of the saved training config) ---
     max_minutes: float | None = None
-    """Stop after this much training wall-clock (evaluate, checkpoint, exit 0); resumable."""
+    """Stop once this process has run this many minutes, init and compile included (the first
+    chunk to end past it is the last: evaluate, checkpoint, exit 0); resumable."""
     restore: str | None = None
     """Continue the run in this RUN_DIR from its newest checkpoint, with its saved config."""
     eval_only: bool = False
