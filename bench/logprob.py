@@ -2,9 +2,9 @@
 
 Times one actor update's worth of work in isolation: `sample` (K Euler steps with the density
 bookkeeping) forward, and the gradient of the SAC actor objective mean(alpha * log pi - Q(a))
-with a fixed random critic, for `exact`, `hutchinson` and `logdet` at d = 8 (ant) and 17
-(humanoid), float32 and bfloat16 matmuls. Each timing is the median over repeats after a warm-up
-call, with device sync. Run on the GPU:
+with a fixed random critic, for `exact`, `hutchinson`, `hutchinson2` and `logdet` at d = 8 (ant)
+and 17 (humanoid), float32 and bfloat16 matmuls. Each timing is the median over repeats after a
+warm-up call, with device sync. Run on the GPU:
 
     python bench/logprob.py --batch-size 8192 --out $OUT/logprob.json
 """
@@ -71,7 +71,7 @@ def main() -> None:
     p.add_argument(
         "--dims", type=int, nargs="+", default=[8, 17], help="action dims (ant 8, humanoid 17)"
     )
-    p.add_argument("--traces", nargs="+", default=["exact", "hutchinson", "logdet"])
+    p.add_argument("--traces", nargs="+", default=["exact", "hutchinson", "hutchinson2", "logdet"])
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     p.add_argument("--batch-size", type=int, default=8192)
     p.add_argument("--flow-steps", type=int, default=4)

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 ACTORS = ("flow", "gaussian")
 CRITICS = ("quantile", "mean")
-TRACES = ("auto", "exact", "hutchinson", "logdet")
+TRACES = ("auto", "exact", "hutchinson", "hutchinson2", "logdet")
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 
@@ -100,9 +100,11 @@ class Config:
     """Transformer blocks of the velocity field."""
     num_heads: int = 4
     """Attention heads (must divide d_model)."""
-    trace: Literal["auto", "exact", "hutchinson", "logdet"] = "auto"
-    """log-prob of the flow: exact Jacobian trace, Hutchinson estimate, exact log-det of each
-    Euler step, or auto (exact up to --auto-exact-max-dim action dims, Hutchinson above)."""
+    trace: Literal["auto", "exact", "hutchinson", "hutchinson2", "logdet"] = "auto"
+    """log-prob of the flow: exact Jacobian trace, Hutchinson estimate, hutchinson2 (Hutchinson
+    less ||dt J||_F^2 / 2 from the same probes: the second-order term, which stops the actor
+    buying entropy with expansions), exact log-det of each Euler step, or auto (the paper's:
+    exact up to --auto-exact-max-dim action dims, Hutchinson above)."""
     hutchinson_probes: int = 1
     """Rademacher probes per Euler step for the Hutchinson trace."""
     auto_exact_max_dim: int = 6

@@ -139,6 +139,26 @@ def test_hutchinson_mean_matches_exact_trace():
     assert s8.var() < samples.var() / 4
 
 
+def test_hutchinson2_mean_is_the_trace_less_half_the_squared_frobenius_norm():
+    """hutchinson2's mean is dt Tr J - dt^2 ||J||_F^2 / 2 (numpy from the full Jacobian); on an
+    expanding linear field it credits less than the true log|det(I + dt J)|, the trace more."""
+    v = _nonlinear_field_6d()
+    a = jax.random.normal(jax.random.key(4), (6,))
+    t, dt = jnp.float32(0.25), 0.25
+    jac = np.asarray(jax.jacfwd(v, 1)(t, a), np.float64)
+    want = dt * np.trace(jac) - 0.5 * dt**2 * np.sum(jac**2)
+    est = lambda k: euler_step_density(v, t, a, dt, k, trace="hutchinson2")[1]
+    samples = np.asarray(jax.jit(jax.vmap(est))(jax.random.split(jax.random.key(5), 4000)))
+    assert samples.std() > 0.05 * abs(want)
+    assert abs(samples.mean() - want) < 4 * samples.std() / math.sqrt(len(samples))
+    for scale in (0.5, 4.0, 40.0):  # J = scale * I: log(1 + dt scale) per dimension
+        lin = lambda t, a, c=scale: c * a
+        got = {tr: float(euler_step_density(lin, t, a, dt, jax.random.key(0), trace=tr)[1])
+               for tr in ("hutchinson", "hutchinson2", "logdet")}  # fmt: skip
+        assert got["hutchinson2"] < got["logdet"] < got["hutchinson"], (scale, got)
+        np.testing.assert_allclose(got["logdet"], 6 * math.log1p(dt * scale), rtol=1e-5)
+
+
 def test_hutchinson_logprob_unbiased_along_flow():
     """With a0 fixed, the Hutchinson log p(u) averaged over probe keys equals the exact one."""
     v = _nonlinear_field_6d()
@@ -257,7 +277,7 @@ def test_flow_actor_gradients():
         assert _sq_norm(g["params"]["obs_out"]) > 0 and _sq_norm(g["params"]["blocks_0"]) > 0
 
 
-@pytest.mark.parametrize("d,trace", [(8, "hutchinson"), (2, "logdet")])
+@pytest.mark.parametrize("d,trace", [(8, "hutchinson"), (8, "hutchinson2"), (2, "logdet")])
 def test_flow_actor_gradients_other_traces(d, trace):
     actor = make_flow_actor(d, flow_steps=2, trace=trace, **_cfg(0))
     obs, params = _obs(), _params(d, 0)

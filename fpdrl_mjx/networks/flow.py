@@ -24,7 +24,7 @@ Params = Any  # a Flax variable dict ({"params": ...}); any pytree of arrays wor
 
 VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]  # (t scalar, a[d]) -> v[d], ONE sample
 
-TRACE_MODES = ("exact", "hutchinson", "logdet", "auto")
+TRACE_MODES = ("exact", "hutchinson", "hutchinson2", "logdet", "auto")
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
@@ -117,7 +117,14 @@ def euler_step_density(
     """One Euler step's velocity v[d] and log-density decrease (scalar) at (t, a[d]).
 
     The returned `dlogp` is what gets SUBTRACTED from log p: dt * Tr(dv/da) for "exact" and
-    (in expectation) "hutchinson", and log|det(I + dt * dv/da)| for "logdet".
+    (in expectation) "hutchinson", and log|det(I + dt * dv/da)| for "logdet". "hutchinson2"
+    adds the second-order term of log det(I + A) = Tr A - Tr(A^2)/2 + ..., A = dt * dv/da,
+    with ||A||_F^2 >= |Tr(A^2)| in place of Tr(A^2): E = Tr A - ||A||_F^2 / 2, from the same
+    JVPs. The trace alone credits an expansion in full (x where log(1 + x) is due), which an
+    actor that maximises entropy can run away with; this never credits more than 1/2 per
+    direction and step, and its mean is below log|det(I + A)| wherever no eigenvalue of I + A
+    has modulus below 1. Strong contractions are still undercharged (3/2 per direction where
+    I + A is singular and log|det| is -inf).
     """
     d = a.shape[-1]
     f = lambda x: velocity_fn(t, x)
@@ -127,13 +134,15 @@ def euler_step_density(
         # Row k of vmap(jvp)(I) is J e_k, so its k-th entry is J_kk: d JVPs, trace of their diag.
         cols = jax.vmap(jvp)(jnp.eye(d, dtype=a.dtype))  # [d, d] = J^T
         dlogp = dt * jnp.trace(cols)
-    elif trace == "hutchinson":
+    elif trace in ("hutchinson", "hutchinson2"):
         if key is None:
-            raise ValueError("trace='hutchinson' needs a key for the probes")
+            raise ValueError(f"trace={trace!r} needs a key for the probes")
         eps = jax.random.rademacher(key, (hutchinson_probes, d), dtype=a.dtype)  # [P, d]
         jeps = jax.vmap(jvp)(eps)  # [P, d]
         # E[eps^T J eps] = Tr(J) for Rademacher eps (E[eps eps^T] = I), one JVP per probe.
         dlogp = dt * jnp.mean(jnp.sum(eps * jeps, axis=-1))
+        if trace == "hutchinson2":  # and E[|J eps|^2] = ||J||_F^2
+            dlogp = dlogp - 0.5 * dt**2 * jnp.mean(jnp.sum(jeps * jeps, axis=-1))
     elif trace == "logdet":
         jac_t = jax.vmap(jvp)(jnp.eye(d, dtype=a.dtype))  # [d, d] = J^T
         # The Euler map a -> a + dt v(t, a) has Jacobian I + dt J; its log|det| makes log_prob
@@ -344,7 +353,8 @@ def make_flow_actor(
     """Flow-matching actor: tanh(Euler-integrated Transformer flow from N(0, I_d)), with log_prob.
 
     trace: "exact" (d JVPs per step), "hutchinson" (`hutchinson_probes` JVPs per step, unbiased),
-    "logdet" (exact log|det| of each Euler step: d JVPs + a d x d slogdet), or "auto" ("exact" if
+    "hutchinson2" (the same JVPs, with the second-order term: `euler_step_density`), "logdet"
+    (exact log|det| of each Euler step: d JVPs + a d x d slogdet), or "auto" ("exact" if
     action_dim <= auto_exact_max_dim else "hutchinson"). Resolved here, once. dtype: of the
     velocity field's matmuls (see `FlowVelocityNet.dtype`).
     """
@@ -388,7 +398,7 @@ def flow_actor(
             s_tok = net.apply(params, obs, method="encode_state")  # [B, d_model], once
 
             def one(s: jax.Array, k: jax.Array) -> tuple[jax.Array, jax.Array]:
-                k_noise, k_probe = jax.random.split(k)  # probes unused unless hutchinson
+                k_noise, k_probe = jax.random.split(k)  # probes unused unless hutchinson*
                 a0 = jax.random.normal(k_noise, (action_dim,), obs.dtype)
                 u, logp_u = flow_sample_and_logprob(
                     velocity_fn(params, s),
