@@ -128,7 +128,7 @@ def main() -> int:
                    choices=["ours", "brax_ppo", "brax_sac"])  # fmt: skip
     p.add_argument("--merge", nargs="*", type=Path, default=[],
                    help="learning.json files of earlier calls: their curves join")  # fmt: skip
-    p.add_argument("--ours-flags", default="--eval-every 2097152")
+    p.add_argument("--ours-flags", default="--eval-every 524288")  # an eval: ~2 s on a GPU
     p.add_argument("--ppo-envs", type=int, default=4096)
     p.add_argument("--ppo-steps", type=int, default=100_000_000)
     p.add_argument("--sac-envs", type=int, default=128)

@@ -22,8 +22,11 @@ case "${1:-1}" in
   3)  # issue 4: whole-loop throughput, ours vs Brax SAC at equal batch / UTD / widths
       timeout 560 python bench/throughput.py --env ant --num-envs 2048 --out "$OUT"/throughput.json 2>&1 \
         | grep -v -iE "warn|warp" | tail -14 ;;
-  4)  # issue 4: eval return against wall-clock, ours vs Brax PPO vs Brax SAC, 3 x 3 minutes
-      timeout 590 python bench/learning.py --env ant --minutes 3 --out-dir "$OUT"/learn 2>&1 \
+  4)  # issue 4: eval return against wall-clock, ours vs Brax PPO vs Brax SAC: two trainers of
+      # 4 minutes a call (compile included), e.g. TRAINERS="ours brax_ppo", then TRAINERS=brax_sac;
+      # put together after with bench/learning.py --merge A/learning.json B/learning.json --trainers
+      timeout 590 python bench/learning.py --env ant --minutes "${MINUTES:-4}" \
+        --trainers ${TRAINERS:-ours brax_ppo} --out-dir "$OUT"/learn 2>&1 \
         | grep -v -iE "warn|warp" | tail -12 ;;
   5)  # issues 7 and 6: 3 seeds vmapped vs 3 sequential runs; cost of --deterministic
       timeout 590 python bench/seeds.py --env ant --num-envs 2048 --total-steps 524288 \
@@ -53,10 +56,11 @@ case "${1:-1}" in
   9)  # issue 4: XLA's memory account of the compiled train_chunk at three sizes
       timeout 400 python bench/memory.py --sizes 256 2048 8192 --compile --out "$OUT"/memory.json \
         -- --env ant 2>&1 | grep -v -iE "warn|warp" | tail -6 ;;
-  10) # the flow's log-prob on ant: the paper's trace (Hutchinson at d = 8) against the exact
-      # per-step log|det| (~3x the actor's cost), one seed each: whole-loop speed, returns, and
-      # whether entropy_true stays near the target with logdet (BENCHMARKS.md, the probe's finding 6)
+  10) # the flow's log-prob on ant: the paper's trace (Hutchinson at d = 8) against its
+      # second-order form (same cost) and the exact per-step log|det| (~3x the actor's cost), one
+      # seed each: whole-loop speed, returns, and whether entropy_true stays near the target
+      # (BENCHMARKS.md, the probe's findings 4-7); two values fit a call: TRACES=logdet another
       timeout 590 python bench/parity.py --env ant --num-envs 2048 --total-steps 1572864 --seeds 1 \
-        --flag trace --values hutchinson logdet --extra "--eval-every 524288" \
+        --flag trace --values ${TRACES:-hutchinson hutchinson2} --extra "--eval-every 524288" \
         --out "$OUT"/trace_ant.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
 esac
