@@ -63,4 +63,9 @@ case "${1:-1}" in
       timeout 590 python bench/parity.py --env ant --num-envs 2048 --total-steps 1572864 --seeds 1 \
         --flag trace --values ${TRACES:-hutchinson hutchinson2} --extra "--eval-every 524288" \
         --out "$OUT"/trace_ant.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
+  11) # issue 4: where the whole loop's time goes, part by part (a profile of one chunk of
+      # FP-DRL and of the SAC mode: rollout, replay, each loss); block 3 again gives the ratios
+      # against Brax SAC on the same code
+      timeout 500 python bench/profile_loop.py --env ant --num-envs 2048 --iters-per-chunk 8 \
+        --variants fpdrl sac --out "$OUT"/profile_loop.json 2>&1 | grep -v -iE "warn|warp" | tail -28 ;;
 esac

@@ -170,25 +170,28 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         count = total(jnp.sum(valid))  # valid rows of the global batch
         alpha = jnp.exp(ls.log_alpha)
 
-        # Critic: quantile Huber (or MSE) towards the entropy-augmented target.
-        next_action, next_logp = actor.sample(ls.actor, next_obs, batch_keys(k_next))
-        next_values = losses.combine_target_critics(
-            critic.apply(ls.target_critic, next_obs, next_action), distributional
-        )
-        y = losses.soft_target(
-            batch.reward * cfg.reward_scale, batch.terminated, next_values, next_logp, alpha,
-            cfg.gamma,
-        )  # fmt: skip
+        # Critic: quantile Huber (or MSE) towards the entropy-augmented target. (The named
+        # scopes only label the ops, for bench/profile_loop.py's account of where time goes.)
+        with jax.named_scope("critic_target"):
+            next_action, next_logp = actor.sample(ls.actor, next_obs, batch_keys(k_next))
+            next_values = losses.combine_target_critics(
+                critic.apply(ls.target_critic, next_obs, next_action), distributional
+            )
+            y = losses.soft_target(
+                batch.reward * cfg.reward_scale, batch.terminated, next_values, next_logp, alpha,
+                cfg.gamma,
+            )  # fmt: skip
 
         def critic_objective(params: Any) -> tuple[jax.Array, jax.Array]:
             pred = critic.apply(params, obs, batch.action)  # [2, B, N]
             return losses.critic_loss(pred, y, distributional, cfg.kappa, valid, count), pred
 
         # This device's share of the loss; summed over the devices, the gradient is the batch's.
-        (c_loss, pred), c_grad = jax.value_and_grad(critic_objective, has_aux=True)(ls.critic)
-        c_grad = total(c_grad)
-        c_updates, critic_opt = critic_tx.update(c_grad, ls.critic_opt, ls.critic)
-        critic_params = optax.apply_updates(ls.critic, c_updates)
+        with jax.named_scope("critic_update"):
+            (c_loss, pred), c_grad = jax.value_and_grad(critic_objective, has_aux=True)(ls.critic)
+            c_grad = total(c_grad)
+            c_updates, critic_opt = critic_tx.update(c_grad, ls.critic_opt, ls.critic)
+            critic_params = optax.apply_updates(ls.critic, c_updates)
 
         # Actor and temperature, every policy_delay critic updates.
         def policy_step(_: None) -> tuple[Any, Any, jax.Array, Any, Metrics]:
@@ -197,16 +200,19 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
                 q = critic.apply(critic_params, obs, action)
                 return losses.actor_loss(q, logp, alpha, valid, count), logp
 
-            (a_loss, logp), a_grad = jax.value_and_grad(actor_objective, has_aux=True)(ls.actor)
-            a_grad = total(a_grad)
-            a_updates, actor_opt = actor_tx.update(a_grad, ls.actor_opt, ls.actor)
-            actor_params = optax.apply_updates(ls.actor, a_updates)
-            al_loss, al_grad = jax.value_and_grad(losses.alpha_loss)(
-                ls.log_alpha, logp, target_entropy, valid, count
-            )
-            al_grad = total(al_grad)
-            al_updates, alpha_opt = alpha_tx.update(al_grad, ls.alpha_opt, ls.log_alpha)
-            log_alpha = optax.apply_updates(ls.log_alpha, al_updates)
+            with jax.named_scope("actor_update"):
+                actor_grad = jax.value_and_grad(actor_objective, has_aux=True)
+                (a_loss, logp), a_grad = actor_grad(ls.actor)
+                a_grad = total(a_grad)
+                a_updates, actor_opt = actor_tx.update(a_grad, ls.actor_opt, ls.actor)
+                actor_params = optax.apply_updates(ls.actor, a_updates)
+            with jax.named_scope("alpha_update"):
+                al_loss, al_grad = jax.value_and_grad(losses.alpha_loss)(
+                    ls.log_alpha, logp, target_entropy, valid, count
+                )
+                al_grad = total(al_grad)
+                al_updates, alpha_opt = alpha_tx.update(al_grad, ls.alpha_opt, ls.log_alpha)
+                log_alpha = optax.apply_updates(ls.log_alpha, al_updates)
             m = {
                 "actor_loss": total(a_loss),
                 "alpha_loss": total(al_loss),
@@ -227,7 +233,8 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
                 ls.num_updates % cfg.policy_delay == 0, policy_step, no_policy_step, None
             )
 
-        target = optax.incremental_update(critic_params, ls.target_critic, cfg.tau)
+        with jax.named_scope("target_ema"):
+            target = optax.incremental_update(critic_params, ls.target_critic, cfg.tau)
         new = LearnerState(
             actor=actor_params,
             critic=critic_params,
@@ -258,9 +265,11 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     ) -> tuple[LearnerState, Metrics]:
         def one(ls: LearnerState, k: jax.Array) -> tuple[LearnerState, Metrics]:
             k_batch, k_upd = jax.random.split(k)
-            batch = replay.sample(
-                buf, k_batch, cfg.batch_size, num_shards=num_shards, shard=jax.lax.axis_index(AXIS)
-            )
+            with jax.named_scope("replay_sample"):
+                batch = replay.sample(
+                    buf, k_batch, cfg.batch_size, num_shards=num_shards,
+                    shard=jax.lax.axis_index(AXIS),
+                )  # fmt: skip
             return update(ls, batch, ns, k_upd)
 
         ls, ms = jax.lax.scan(one, ls, jax.random.split(key, cfg.updates_per_step))
@@ -286,12 +295,14 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         obs = state.env.obs  # this device's envs
         act_keys = env_keys(k_act, state.env.env_id)  # by global env id: layout-independent
         uniform = lambda k: jax.random.uniform(k, (act_size,), jnp.float32, -1.0, 1.0)
-        action = jax.lax.cond(
-            state.iteration < start_iters,
-            lambda: jax.vmap(uniform)(act_keys),
-            lambda: policy_sample(state.learner.actor, state.obs_norm, obs, act_keys),
-        )
-        env_state = env.step(state.env, action)
+        with jax.named_scope("act"):
+            action = jax.lax.cond(
+                state.iteration < start_iters,
+                lambda: jax.vmap(uniform)(act_keys),
+                lambda: policy_sample(state.learner.actor, state.obs_norm, obs, act_keys),
+            )
+        with jax.named_scope("env_step"):
+            env_state = env.step(state.env, action)
         tr = Transition(
             obs=obs,
             action=action,
@@ -300,12 +311,13 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
             terminated=env_state.terminated.astype(jnp.float32),
             valid=(~env_state.nan).astype(jnp.float32),
         )
-        buf = replay.insert(state.buffer, tr)
-        ns = (
-            normalizer.update(state.obs_norm, obs, axis_name=AXIS)
-            if cfg.normalize_obs
-            else state.obs_norm
-        )
+        with jax.named_scope("replay_insert"):
+            buf = replay.insert(state.buffer, tr)
+            ns = (
+                normalizer.update(state.obs_norm, obs, axis_name=AXIS)
+                if cfg.normalize_obs
+                else state.obs_norm
+            )
         # Past learning_starts, and the buffer holds that many steps again: a run resumed from a
         # checkpoint without its buffer (--no-checkpoint-buffer) refills it before learning on.
         learn = (state.iteration + 1 >= start_iters) & (buf.size >= min(start_iters, buf.capacity))

@@ -1,0 +1,190 @@
+"""Where the whole training loop's time goes, part by part: a profile of one compiled chunk.
+
+Builds the trainer's own `train_chunk` (as `bench/throughput.py` configures it: batch, updates
+per vectorised step, network widths), runs one chunk of random acting and one of learning, then
+records a third under `jax.profiler`. Every kernel (GPU) or thunk (CPU) in the trace names the
+HLO instruction it ran; the compiled module's metadata gives that instruction's JAX name stack,
+and the named scopes of `fpdrl_mjx/loop.py` (act, env_step, replay_insert, replay_sample,
+critic_target, critic_update, actor_update, alpha_update, target_ema) sort the time. Prints, per
+variant, milliseconds per vectorised env step in each part, its share of all kernel time,
+kernels launched, and how busy the device was (kernel time / wall time; on a CPU, thunks of
+several threads overlap, so it can pass 1). "other" is JAX code outside those scopes (keys,
+metrics), "(no metadata)" what XLA added itself (copies of loop carries).
+
+    python bench/profile_loop.py --env ant --num-envs 2048 --variants fpdrl sac --out $OUT/pl.json
+    python bench/profile_loop.py --env inverted_pendulum --num-envs 8 --batch-size 64 \\
+        --iters-per-chunk 16 --variants sac  # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import glob
+import gzip
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+SCOPES = ("act", "env_step", "replay_insert", "replay_sample", "critic_target", "critic_update",
+          "actor_update", "alpha_update", "target_ema")  # fmt: skip
+VARIANTS = {"fpdrl": ("flow", "quantile"), "sac": ("gaussian", "mean")}
+# `%name = type opcode(...), ..., metadata={op_name="jit(train_chunk)/while/body/..." ...}`
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$")
+_OPCODE = re.compile(r"\s([a-z][\w\-]*)\(")
+_OP_NAME = re.compile(r'metadata=\{[^}]*?op_name="([^"]*)"')
+# Instructions whose trace events enclose those of the instructions they run (on a CPU, a
+# while thunk spans its body's thunks): counting them too would count that time twice.
+CONTAINERS = ("while", "conditional", "call", "async-start", "async-done")
+NO_METADATA = "(no metadata)"  # instructions XLA added (copies of loop carries, ...)
+
+
+def scope_of(op_name: str) -> str:
+    """The innermost of our named scopes in a JAX name stack ('other' if none): the stack's
+    parts are split on '/' and unwrapped from transformations such as transpose(jvp(...))."""
+    found = "other"
+    for part in op_name.split("/"):
+        for name in re.split(r"[()]", part):
+            if name in SCOPES:
+                found = name
+    return found
+
+
+def instruction_scopes(hlo_text: str) -> dict[str, str | None]:
+    """HLO instruction name -> our scope (None for a control-flow container), from a compiled
+    module's text."""
+    out: dict[str, str | None] = {}
+    for line in hlo_text.splitlines():
+        m = _INSTR.match(line)
+        if not m:
+            continue
+        op = _OPCODE.search(" " + m.group(2))
+        if op and op.group(1) in CONTAINERS:
+            out[m.group(1)] = None
+            continue
+        name = _OP_NAME.search(m.group(2))
+        out[m.group(1)] = scope_of(name.group(1)) if name else NO_METADATA
+    return out
+
+
+def device_events(trace_dir: str) -> list[dict]:
+    """The trace's complete events that ran an HLO instruction (args.hlo_op), device kernels
+    on a GPU and XLA's thunks on a CPU."""
+    files = glob.glob(os.path.join(trace_dir, "**", "*perfetto_trace.json.gz"), recursive=True)
+    if not files:
+        return []
+    with gzip.open(files[0], "rt") as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    return [e for e in events if e.get("ph") == "X" and (e.get("args") or {}).get("hlo_op")]
+
+
+def config_for(a: argparse.Namespace, actor: str, critic: str):
+    from fpdrl_mjx.config import Config
+
+    chunk = a.num_envs * a.iters_per_chunk
+    return dataclasses.replace(
+        Config(),
+        env=a.env, actor=actor, critic=critic, num_envs=a.num_envs, batch_size=a.batch_size,
+        updates_per_step=a.updates, learning_starts=chunk, log_every=chunk,
+        total_steps=chunk * 3, buffer_size=a.buffer_size, critic_hidden=(256, 256),
+        actor_hidden=(256, 256), episode_length=1000, eval_every=0, eval_episodes=0,
+        checkpoint_every=0, checkpoint_buffer=False,
+    )  # fmt: skip
+
+
+def profile(a: argparse.Namespace, variant: str) -> dict:
+    import jax
+
+    from fpdrl_mjx import loop
+    from fpdrl_mjx.train import make_env, resolved
+
+    cfg = resolved(config_for(a, *VARIANTS[variant]))
+    env = make_env(cfg)
+    programs = loop.build(cfg, env)
+    state = programs.init(jax.random.key(0))
+    t = time.perf_counter()
+    compiled = programs.train_chunk.lower(state).compile()
+    compile_s = time.perf_counter() - t
+    scopes = instruction_scopes(compiled.as_text())
+    for _ in range(2):  # random acting (learning_starts), then the first learning chunk
+        state, _ = jax.block_until_ready(compiled(state))
+    with tempfile.TemporaryDirectory() as tdir:
+        with jax.profiler.trace(tdir, create_perfetto_trace=True):
+            t = time.perf_counter()
+            state, _ = jax.block_until_ready(compiled(state))
+            wall = time.perf_counter() - t
+        events = device_events(tdir)
+    iters = cfg.iters_per_chunk()
+    per: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
+    unknown = 0
+    for e in events:
+        op = e["args"]["hlo_op"]
+        if op not in scopes:
+            unknown += 1  # an instruction not in the module's text
+        part = scopes.get(op, NO_METADATA)
+        if part is None:
+            continue
+        rec = per[part]
+        rec[0] += 1
+        rec[1] += float(e.get("dur", 0.0))  # microseconds
+    busy_us = sum(v[1] for v in per.values())
+    return {
+        "variant": variant, "actor": cfg.actor, "critic": cfg.critic, "physics": cfg.physics,
+        "num_envs": cfg.num_envs, "batch_size": cfg.batch_size, "updates": cfg.updates_per_step,
+        "compile_s": compile_s, "wall_ms_per_iter": 1000 * wall / iters,
+        "env_steps_per_s": cfg.num_envs * iters / wall,
+        "kernel_ms_per_iter": busy_us / 1000 / iters, "busy_fraction": busy_us / 1e6 / wall,
+        "events": len(events), "events_not_in_module": unknown,
+        "parts": {k: {"ms_per_iter": v[1] / 1000 / iters, "share": v[1] / max(busy_us, 1e-9),
+                      "events_per_iter": v[0] / iters}
+                  for k, v in sorted(per.items(), key=lambda kv: -kv[1][1])},
+    }  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--env", default="ant")
+    p.add_argument("--num-envs", type=int, default=2048)
+    p.add_argument("--batch-size", type=int, default=8192)
+    p.add_argument("--updates", type=int, default=8, help="gradient updates per env step")
+    p.add_argument("--iters-per-chunk", type=int, default=32, help="vectorised steps a chunk")
+    p.add_argument("--buffer-size", type=int, default=1 << 20)
+    p.add_argument("--variants", nargs="+", default=["fpdrl", "sac"], choices=sorted(VARIANTS))
+    p.add_argument("--out", type=Path, default=Path("profile_loop.json"))
+    a = p.parse_args()
+    import jax
+
+    res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": []}
+    for v in a.variants:
+        try:
+            row = profile(a, v)
+        except Exception as e:  # one failed variant must not lose the others
+            row = {"variant": v, "error": repr(e)[-300:]}
+        res["rows"].append(row)
+        a.out.write_text(json.dumps(res, indent=1))
+    print(f"\ndevice {res['device']}, jax {res['jax']}, {a.env}, {a.num_envs} envs, batch "
+          f"{a.batch_size}, {a.updates} updates per env step; ms per env step")  # fmt: skip
+    for r in res["rows"]:
+        if "error" in r:
+            print(f"{r['variant']}: ERROR {r['error'][-80:]}")
+            continue
+        print(f"{r['variant']} ({r['actor']} + {r['critic']}, {r['physics']} physics): wall "
+              f"{r['wall_ms_per_iter']:.2f} ms, kernels {r['kernel_ms_per_iter']:.2f} ms (busy "
+              f"{r['busy_fraction']:.2f}), {r['env_steps_per_s']:,.0f} env-steps/s, compile "
+              f"{r['compile_s']:.0f} s, {r['events_not_in_module']} of {r['events']} events "
+              "not in the module")  # fmt: skip
+        for k, v in r["parts"].items():
+            print(f"  {k:14} {v['ms_per_iter']:8.3f} ms  {100 * v['share']:5.1f}%  "
+                  f"{v['events_per_iter']:6.1f} kernels")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
