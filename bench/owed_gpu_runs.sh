@@ -68,4 +68,11 @@ case "${1:-1}" in
       # against Brax SAC on the same code
       timeout 500 python bench/profile_loop.py --env ant --num-envs 2048 --iters-per-chunk 8 \
         --variants fpdrl sac --out "$OUT"/profile_loop.json 2>&1 | grep -v -iE "warn|warp" | tail -28 ;;
+  12) # issue 4: scaling, whole-loop env-steps/s at each envs count (2048 is block 3's); each
+      # size compiles its own programs, so FP-DRL (~110 s a compile) takes two sizes a call:
+      # VARIANTS="raw sac" first, then VARIANTS=fpdrl SIZES="256 1024", then SIZES="4096 8192"
+      for n in ${SIZES:-256 1024 4096 8192}; do
+        timeout 280 python bench/throughput.py --env ant --num-envs "$n" --variants ${VARIANTS:-raw sac} \
+          --chunks 2 --out "$OUT"/scaling_"$n".json 2>&1 | grep -v -iE "warn|warp" | tail -6
+      done ;;
 esac
