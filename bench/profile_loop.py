@@ -74,16 +74,21 @@ def instruction_scopes(hlo_text: str) -> dict[str, str | None]:
     return out
 
 
-def device_events(trace_dir: str) -> list[dict]:
-    """The trace's complete events that ran an HLO instruction (args.hlo_op), device kernels
-    on a GPU and XLA's thunks on a CPU."""
+def trace_events(trace_dir: str) -> list[dict]:
+    """All events of the perfetto trace that `jax.profiler.trace` wrote under trace_dir."""
     files = glob.glob(os.path.join(trace_dir, "**", "*perfetto_trace.json.gz"), recursive=True)
     if not files:
         return []
     with gzip.open(files[0], "rt") as f:
         trace = json.load(f)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    return [e for e in events if e.get("ph") == "X" and (e.get("args") or {}).get("hlo_op")]
+    return trace["traceEvents"] if isinstance(trace, dict) else trace
+
+
+def device_events(trace_dir: str) -> list[dict]:
+    """The trace's complete events that ran an HLO instruction (args.hlo_op), device kernels
+    on a GPU and XLA's thunks on a CPU."""
+    return [e for e in trace_events(trace_dir)
+            if e.get("ph") == "X" and (e.get("args") or {}).get("hlo_op")]  # fmt: skip
 
 
 def config_for(a: argparse.Namespace, actor: str, critic: str):

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import argparse
 import collections
-import glob
-import gzip
 import json
-import os
 import tempfile
 import time
+
+from profile_loop import trace_events
 
 
 def _time_scan(fn, state, reps: int) -> float:
@@ -71,12 +70,7 @@ def stages(env_name: str, n: int, reps: int) -> dict:
 
 
 def _gpu_kernel_events(trace_dir: str) -> tuple[list[dict], dict]:
-    files = glob.glob(os.path.join(trace_dir, "**", "*perfetto_trace.json.gz"), recursive=True)
-    if not files:
-        return [], {}
-    with gzip.open(files[0], "rt") as f:
-        trace = json.load(f)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    events = trace_events(trace_dir)
     # pid -> process name; GPU streams carry names like "/device:GPU:0 ..."
     pnames = {e["pid"]: e.get("args", {}).get("name", "") for e in events
               if e.get("ph") == "M" and e.get("name") == "process_name"}  # fmt: skip
