@@ -106,7 +106,7 @@ class Config:
     buying entropy with expansions), exact log-det of each Euler step, or auto (the paper's:
     exact up to --auto-exact-max-dim action dims, Hutchinson above)."""
     hutchinson_probes: int = 1
-    """Rademacher probes per Euler step for the Hutchinson trace."""
+    """Rademacher probes per Euler step for the Hutchinson traces (hutchinson, hutchinson2)."""
     auto_exact_max_dim: int = 6
     """Largest action dimension for which trace=auto computes the exact trace."""
     num_quantiles: int = 32
