@@ -151,14 +151,17 @@ def main() -> int:
         except (OSError, ValueError, KeyError) as e:
             p.error(f"--merge {f}: not a learning.json ({e})")
     args = {**vars(a), "out_dir": str(a.out_dir), "merge": [str(f) for f in a.merge]}
+    out = a.out_dir / "learning.json"
+    save = lambda: out.write_text(json.dumps({"args": args, "curves": curves}, indent=1))
+    if not a.trainers:
+        save()  # a merge alone
     for name in a.trainers:
         t = time.perf_counter()
         curves[name] = run_ours(a) if name == "ours" else run_brax(name, a)
         pts = [p for p in curves[name] if p["eval_return"] is not None]
         last = f", last {pts[-1]['eval_return']:.1f} at {pts[-1]['wall_s']:.0f} s" if pts else ""
         print(f"{name}: {len(pts)} points in {time.perf_counter() - t:.0f} s{last}", flush=True)
-        (a.out_dir / "learning.json").write_text(json.dumps({"args": args, "curves": curves}))
-    (a.out_dir / "learning.json").write_text(json.dumps({"args": args, "curves": curves}, indent=1))
+        save()  # after each trainer: a call cut short keeps the ones done
     plot(curves, a.out_dir / "learning.png", a.env)
     marks = sorted({m for m in (2, 5, 8, 10) if m < a.minutes} | {a.minutes})
     print(f"\n{a.env}: best eval return reached by each wall-clock mark (minutes)")

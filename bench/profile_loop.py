@@ -1,7 +1,7 @@
 """Where the whole training loop's time goes, part by part: a profile of one compiled chunk.
 
-Builds the trainer's own `train_chunk` (as `bench/throughput.py` configures it: batch, updates
-per vectorised step, network widths), runs one chunk of random acting and one of learning, then
+Builds the trainer's own `train_chunk` (the run `bench/throughput.py` times: batch, updates per
+vectorised step, network widths), runs one chunk of random acting and one of learning, then
 records a third under `jax.profiler`. Every kernel (GPU) or thunk (CPU) in the trace names the
 HLO instruction it ran; the compiled module's metadata gives that instruction's JAX name stack,
 and the named scopes of `fpdrl_mjx/loop.py` (act, env_step, replay_insert, replay_sample,
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import dataclasses
 import glob
 import gzip
 import json
@@ -32,6 +31,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from throughput import bench_config  # noqa: E402  (bench/, this script's own folder)
 
 SCOPES = ("act", "env_step", "replay_insert", "replay_sample", "critic_target", "critic_update",
           "actor_update", "alpha_update", "target_ema")  # fmt: skip
@@ -91,27 +92,13 @@ def device_events(trace_dir: str) -> list[dict]:
             if e.get("ph") == "X" and (e.get("args") or {}).get("hlo_op")]  # fmt: skip
 
 
-def config_for(a: argparse.Namespace, actor: str, critic: str):
-    from fpdrl_mjx.config import Config
-
-    chunk = a.num_envs * a.iters_per_chunk
-    return dataclasses.replace(
-        Config(),
-        env=a.env, actor=actor, critic=critic, num_envs=a.num_envs, batch_size=a.batch_size,
-        updates_per_step=a.updates, learning_starts=chunk, log_every=chunk,
-        total_steps=chunk * 3, buffer_size=a.buffer_size, critic_hidden=(256, 256),
-        actor_hidden=(256, 256), episode_length=1000, eval_every=0, eval_episodes=0,
-        checkpoint_every=0, checkpoint_buffer=False,
-    )  # fmt: skip
-
-
 def profile(a: argparse.Namespace, variant: str) -> dict:
     import jax
 
     from fpdrl_mjx import loop
     from fpdrl_mjx.train import make_env, resolved
 
-    cfg = resolved(config_for(a, *VARIANTS[variant]))
+    cfg = resolved(bench_config(a, *VARIANTS[variant], chunks=2))
     env = make_env(cfg)
     programs = loop.build(cfg, env)
     state = programs.init(jax.random.key(0))

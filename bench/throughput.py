@@ -26,23 +26,35 @@ def _peak_gb() -> float | None:
     return None if p is None else p / 2**30
 
 
-def run_ours(a: argparse.Namespace, actor: str, critic: str, dtype: str = "float32") -> dict:
+def bench_config(a: argparse.Namespace, actor: str, critic: str, *, chunks: int,
+                 dtype: str = "float32"):  # fmt: skip
+    """The run this script (and bench/profile_loop.py) times: Brax SAC's widths (2 x 256), one
+    chunk of random acting (learning_starts), then `chunks` of learning; no evals, no saves."""
     import dataclasses
 
     from fpdrl_mjx.config import Config
-    from fpdrl_mjx.train import train
 
     chunk = a.num_envs * a.iters_per_chunk
-    cfg = dataclasses.replace(
+    return dataclasses.replace(
         Config(),
         env=a.env, actor=actor, critic=critic, num_envs=a.num_envs, batch_size=a.batch_size,
         updates_per_step=a.updates, learning_starts=chunk, log_every=chunk,
-        total_steps=chunk * (1 + a.chunks), buffer_size=a.buffer_size,
+        total_steps=chunk * (1 + chunks), buffer_size=a.buffer_size,
         critic_hidden=(256, 256), actor_hidden=(256, 256), eval_every=0, eval_episodes=0,
         checkpoint_every=0, checkpoint_buffer=False,
-        run_dir=tempfile.mkdtemp(prefix=f"bench-{actor}-{critic}-"),
         episode_length=1000, max_minutes=None, matmul_dtype=dtype,
     )  # fmt: skip
+
+
+def run_ours(a: argparse.Namespace, actor: str, critic: str, dtype: str = "float32") -> dict:
+    import dataclasses
+
+    from fpdrl_mjx.train import train
+
+    cfg = dataclasses.replace(
+        bench_config(a, actor, critic, chunks=a.chunks, dtype=dtype),
+        run_dir=tempfile.mkdtemp(prefix=f"bench-{actor}-{critic}-"),
+    )
     r = train(cfg, quiet=True)
     learn = r.records[1:]  # the first chunk is random acting only (learning_starts)
     sps = [x["env_steps_per_s"] for x in learn]

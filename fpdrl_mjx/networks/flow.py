@@ -20,11 +20,13 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from fpdrl_mjx.config import TRACES
+
 Params = Any  # a Flax variable dict ({"params": ...}); any pytree of arrays works for the API.
 
 VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]  # (t scalar, a[d]) -> v[d], ONE sample
 
-TRACE_MODES = ("exact", "hutchinson", "hutchinson2", "logdet", "auto")
+TRACE_MODES = TRACES  # the one list of the modes, in the (jax-free) config module
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
