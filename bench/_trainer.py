@@ -7,10 +7,13 @@ timings include nothing a user would not pay for and nothing left over from anot
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,22 +33,60 @@ class Trained:
     records: list[dict] = field(default_factory=list)
 
 
-def train(env: str, run_dir: Path, *flags: str, timeout: float | None = None) -> Trained:
+def train(
+    env: str, run_dir: Path, *flags: str, timeout: float | None = None, share: int = 1
+) -> Trained:
     """`python run.py --env ENV --run-dir RUN_DIR FLAGS...` (no checkpoints), timed start to exit.
 
     A run killed by `timeout` keeps whatever metrics it had written (rc -1, error "timed out").
+    `share` > 1: the run shares its accelerator with that many processes, so it takes only its
+    part of the accelerator's memory (JAX would otherwise claim 75% of it in each).
     """
     cmd = [sys.executable, str(ROOT / "run.py"), "--env", env, "--run-dir", str(run_dir),
            *NO_CHECKPOINTS, *flags]  # fmt: skip
+    env_vars = dict(os.environ)
+    if share > 1:
+        env_vars.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / share:.3f}")
     t = time.perf_counter()
     try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env_vars)
         rc, err = r.returncode, r.stderr.strip()
         error = (err.splitlines()[-1] if err else f"exit {rc}") if rc else None
     except subprocess.TimeoutExpired:
         rc, error = -1, "timed out"
     wall = time.perf_counter() - t
     return Trained(cmd, rc, wall, error, read_metrics(run_dir))
+
+
+def train_all(
+    jobs: list[tuple[str, Path, list[str]]],
+    *,
+    parallel: int = 1,
+    timeout: float | None = None,
+    done=None,
+) -> list[Trained]:
+    """`train(env, run_dir, *flags)` for each job, at most `parallel` processes at once on the
+    one accelerator; results in the jobs' order, `done(i, trained)` called as each one ends.
+
+    Several runs at once trade each run's speed for the total: one compiles (on the host) while
+    another trains, and the small kernels of 2048-env programs leave the GPU idle between them.
+    Their env-steps/s then measure a shared card, not a run alone: use parallel=1 for timings.
+    """
+    if parallel < 1:
+        raise ValueError(f"parallel must be >= 1, got {parallel}")
+    share = min(parallel, len(jobs))
+    lock = threading.Lock()  # `done` runs one at a time (it may write a shared file)
+
+    def one(i: int) -> Trained:
+        env, run_dir, flags = jobs[i]
+        t = train(env, run_dir, *flags, timeout=timeout, share=share)
+        if done is not None:
+            with lock:
+                done(i, t)
+        return t
+
+    with ThreadPoolExecutor(max_workers=max(share, 1)) as pool:
+        return list(pool.map(one, range(len(jobs))))
 
 
 def refuse_taken(parser, *run_dirs: Path) -> None:

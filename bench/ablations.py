@@ -20,7 +20,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from _trainer import refuse_taken, train
+from _trainer import refuse_taken, train_all
 
 # name: flags that make the variant (everything else identical)
 VARIANTS: dict[str, list[str]] = {
@@ -47,24 +47,31 @@ def main() -> int:
     p.add_argument("--extra", default="", help="flags passed to every run")
     p.add_argument("--out-dir", type=Path, default=Path("ablations"))
     p.add_argument("--timeout-s", type=float, default=None, help="per variant")
+    p.add_argument("--parallel", type=int, default=1,
+                   help="variants trained at once on the one accelerator (their returns are "
+                        "unchanged; their wall-clock is then a shared card's)")  # fmt: skip
     a = p.parse_args()
+    if a.parallel < 1:
+        p.error(f"--parallel must be >= 1, got {a.parallel}")
     refuse_taken(p, *(a.out_dir / v for v in a.variants))
     a.out_dir.mkdir(parents=True, exist_ok=True)
     eval_every = a.eval_every or max(a.total_steps // 20, 1)
-    rows = []
-    for name in a.variants:
-        run_dir = a.out_dir / name
-        t = train(a.env, run_dir, *VARIANTS[name], "--total-steps", str(a.total_steps),
-                  "--seed", str(a.seed), "--num-seeds", str(a.num_seeds),
-                  "--eval-every", str(eval_every),
-                  *(["--num-envs", str(a.num_envs)] if a.num_envs else []),
-                  *shlex.split(a.extra), timeout=a.timeout_s)  # fmt: skip
-        row = {"variant": name, "rc": t.rc, "wall_s": t.wall_s, "cmd": t.cmd}
-        if t.rc:
-            row["error"] = t.error
+    common = ["--total-steps", str(a.total_steps), "--seed", str(a.seed),
+              "--num-seeds", str(a.num_seeds), "--eval-every", str(eval_every),
+              *(["--num-envs", str(a.num_envs)] if a.num_envs else []),
+              *shlex.split(a.extra)]  # fmt: skip
+    jobs = [(a.env, a.out_dir / v, [*VARIANTS[v], *common]) for v in a.variants]
+    rows: list[dict] = []
+
+    def record(i: int, t) -> None:  # written as each variant ends: a call cut short keeps those
+        row = {"variant": a.variants[i], "rc": t.rc, "wall_s": t.wall_s, "cmd": t.cmd,
+               "parallel": a.parallel, **({"error": t.error} if t.rc else {})}  # fmt: skip
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "cmd"}), flush=True)
-    (a.out_dir / "ablations.json").write_text(json.dumps(rows, indent=1))
+        (a.out_dir / "ablations.json").write_text(json.dumps(rows, indent=1))
+
+    train_all(jobs, parallel=a.parallel, timeout=a.timeout_s, done=record)
+    rows.sort(key=lambda r: a.variants.index(r["variant"]))
 
     from fpdrl_mjx import plot, report
 

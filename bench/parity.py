@@ -21,17 +21,19 @@ import sys
 import tempfile
 from pathlib import Path
 
-from _trainer import ROOT, steady_env_steps_per_s, train
+from _trainer import ROOT, Trained, steady_env_steps_per_s, train_all
 
 sys.path.insert(0, str(ROOT))
 
 from fpdrl_mjx.report import mean_std, paper_metric  # noqa: E402
 
 
-def run(a: argparse.Namespace, tmp: Path, value: str) -> dict:
-    t = train(a.env, tmp / value, *shlex.split(a.extra), "--num-envs", str(a.num_envs),
-              "--total-steps", str(a.total_steps), "--num-seeds", str(a.seeds),
-              f"--{a.flag}", value)  # fmt: skip
+def flags(a: argparse.Namespace, value: str) -> list[str]:
+    return [*shlex.split(a.extra), "--num-envs", str(a.num_envs), "--total-steps",
+            str(a.total_steps), "--num-seeds", str(a.seeds), f"--{a.flag}", value]  # fmt: skip
+
+
+def summary(value: str, t: Trained) -> dict:
     if t.rc:
         return {"value": value, "error": t.error}
     per_seed = []
@@ -58,13 +60,26 @@ def main() -> int:
     p.add_argument("--values", nargs="+", default=["jax", "warp"])
     p.add_argument("--extra", default="", help="flags passed to every run (before the others)")
     p.add_argument("--out", type=Path, default=Path("parity.json"))
+    p.add_argument("--parallel", type=int, default=1,
+                   help="values trained at once on the one accelerator (their returns are "
+                        "unchanged; their env-steps/s are then a shared card's)")  # fmt: skip
     a = p.parse_args()
+    if a.parallel < 1:
+        p.error(f"--parallel must be >= 1, got {a.parallel}")
     rows: list[dict] = []
+
+    def record(i: int, t: Trained) -> None:  # after each value: a call cut short keeps those
+        rows.append({**summary(a.values[i], t), "parallel": a.parallel})
+        a.out.write_text(json.dumps({"flag": a.flag, "rows": rows}, indent=1))
+
     with tempfile.TemporaryDirectory() as tmp:
-        for v in a.values:  # written after each value: a call cut short keeps the ones done
-            rows.append(run(a, Path(tmp), v))
-            a.out.write_text(json.dumps({"flag": a.flag, "rows": rows}, indent=1))
-    print(f"\n{a.env}, {a.num_envs} envs, {a.total_steps} steps, {a.seeds} seeds, --{a.flag}")
+        jobs = [(a.env, Path(tmp) / v, flags(a, v)) for v in a.values]
+        train_all(jobs, parallel=a.parallel, done=record)
+    rows.sort(key=lambda r: a.values.index(r["value"]))
+    shared = f", {a.parallel} at once (env-steps/s of a shared card)" if a.parallel > 1 else ""
+    print(
+        f"\n{a.env}, {a.num_envs} envs, {a.total_steps} steps, {a.seeds} seeds, --{a.flag}{shared}"
+    )
     w = max(len(v) for v in a.values)
     for r in rows:
         if "error" in r:
