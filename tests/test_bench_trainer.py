@@ -18,7 +18,8 @@ def test_train_all_keeps_the_jobs_order_and_reports_each_run(tmp_path):
     assert [t.cmd[t.cmd.index("--env") + 1] for t in out] == ["nope-a", "nope-b", "nope-c"]
     assert sorted(seen) == [(0, 2), (1, 2), (2, 2)]  # argparse's exit status, once per job
     assert all(t.error.startswith("error: --env: got 'nope-") for t in out)
-    assert all(t.records == [] and not (tmp_path / e).exists() for t, e in zip(out, "abc"))
+    assert all(t.records == [] for t in out)
+    assert not any(run_dir.exists() for _, run_dir, _ in jobs)  # refused before any run dir
 
 
 def test_train_all_refuses_a_parallel_below_one(tmp_path):
