@@ -35,6 +35,7 @@ case "${1:-1}" in
       # PARALLEL of them at once on the card (returns unchanged; one compiles while others train)
       timeout 590 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
         --eval-every "${EVAL:-262144}" --parallel "${PARALLEL:-1}" --timeout-s 575 \
+        --num-envs "${NUM_ENVS:-2048}" --extra "${EXTRA:-}" \
         --variants ${VARIANTS:-fpdrl sac} --out-dir "$OUT"/abl 2>&1 | grep -v -iE "warn|warp" | tail -20 ;;
   7)  # issue 10: MJX's Warp implementation (carry .wp1 with .whl, then .wp2, in two warm calls,
       # see bench/fetch_warp.sh): raw stepping, ours on JAX vs ours on Warp in the same call,
@@ -67,8 +68,9 @@ case "${1:-1}" in
         --extra "--eval-every 524288" \
         --out "$OUT"/trace_ant.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
   11) # issue 4: where the whole loop's time goes, part by part (a profile of one chunk of
-      # FP-DRL and of the SAC mode: rollout, replay, each loss); block 3 again gives the ratios
-      # against Brax SAC on the same code
+      # FP-DRL and of the SAC mode: rollout, replay, each loss), with XLA's command buffers off
+      # so that each kernel names its instruction (with them on, 2026-12-16 on an H100, 98% of
+      # the kernels named only their CUDA graph); block 3 again gives the ratios against Brax SAC
       timeout 500 python bench/profile_loop.py --env ant --num-envs 2048 --iters-per-chunk 8 \
         --variants fpdrl sac --out "$OUT"/profile_loop.json 2>&1 | grep -v -iE "warn|warp" | tail -28 ;;
   12) # issue 4: scaling, whole-loop env-steps/s at each envs count (2048 is block 3's); each

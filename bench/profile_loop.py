@@ -9,7 +9,14 @@ critic_target, critic_update, actor_update, alpha_update, target_ema) sort the t
 variant, milliseconds per vectorised env step in each part, its share of all kernel time,
 kernels launched, and how busy the device was (kernel time / wall time; on a CPU, thunks of
 several threads overlap, so it can pass 1). "other" is JAX code outside those scopes (keys,
-metrics), "(no metadata)" what XLA added itself (copies of loop carries).
+metrics), "(no metadata)" what XLA added itself (copies of loop carries), "(not in the module)"
+events naming no instruction of the module (their names are listed: the top ones by time).
+
+On a GPU, XLA runs a loop body's kernels as CUDA graphs (command buffers), and the profiler then
+names the graph, not the instructions (an H100, 2026-12-16: 98% of the events). The script turns
+command buffers off (`--xla_gpu_enable_command_buffer=`) unless `--keep-command-buffers`: each
+kernel is then launched alone, so the parts are exact while the wall time is that of a program
+without graphs (compare it with a `--keep-command-buffers` run, or bench/throughput.py).
 
     python bench/profile_loop.py --env ant --num-envs 2048 --variants fpdrl sac --out $OUT/pl.json
     python bench/profile_loop.py --env inverted_pendulum --num-envs 8 --batch-size 64 \\
@@ -45,6 +52,7 @@ _OP_NAME = re.compile(r'metadata=\{[^}]*?op_name="([^"]*)"')
 # while thunk spans its body's thunks): counting them too would count that time twice.
 CONTAINERS = ("while", "conditional", "call", "async-start", "async-done")
 NO_METADATA = "(no metadata)"  # instructions XLA added (copies of loop carries, ...)
+NOT_IN_MODULE = "(not in the module)"  # events naming no instruction (e.g. a CUDA graph)
 
 
 def scope_of(op_name: str) -> str:
@@ -116,17 +124,17 @@ def profile(a: argparse.Namespace, variant: str) -> dict:
         events = device_events(tdir)
     iters = cfg.iters_per_chunk()
     per: dict[str, list[float]] = collections.defaultdict(lambda: [0, 0.0])
-    unknown = 0
+    unknown: collections.Counter[str] = collections.Counter()  # its time (us) by name
     for e in events:
-        op = e["args"]["hlo_op"]
+        op, dur = e["args"]["hlo_op"], float(e.get("dur", 0.0))  # microseconds
         if op not in scopes:
-            unknown += 1  # an instruction not in the module's text
-        part = scopes.get(op, NO_METADATA)
+            unknown[op] += dur
+        part = scopes.get(op, NOT_IN_MODULE)
         if part is None:
             continue
         rec = per[part]
         rec[0] += 1
-        rec[1] += float(e.get("dur", 0.0))  # microseconds
+        rec[1] += dur
     busy_us = sum(v[1] for v in per.values())
     return {
         "variant": variant, "actor": cfg.actor, "critic": cfg.critic, "physics": cfg.physics,
@@ -134,7 +142,9 @@ def profile(a: argparse.Namespace, variant: str) -> dict:
         "compile_s": compile_s, "wall_ms_per_iter": 1000 * wall / iters,
         "env_steps_per_s": cfg.num_envs * iters / wall,
         "kernel_ms_per_iter": busy_us / 1000 / iters, "busy_fraction": busy_us / 1e6 / wall,
-        "events": len(events), "events_not_in_module": unknown,
+        "command_buffers": a.keep_command_buffers, "events": len(events),
+        "events_not_in_module": sum(1 for e in events if e["args"]["hlo_op"] not in scopes),
+        "not_in_module_top": {k: v / 1000 / iters for k, v in unknown.most_common(8)},
         "parts": {k: {"ms_per_iter": v[1] / 1000 / iters, "share": v[1] / max(busy_us, 1e-9),
                       "events_per_iter": v[0] / iters}
                   for k, v in sorted(per.items(), key=lambda kv: -kv[1][1])},
@@ -151,7 +161,13 @@ def main() -> None:
     p.add_argument("--buffer-size", type=int, default=1 << 20)
     p.add_argument("--variants", nargs="+", default=["fpdrl", "sac"], choices=sorted(VARIANTS))
     p.add_argument("--out", type=Path, default=Path("profile_loop.json"))
+    p.add_argument("--keep-command-buffers", action="store_true",
+                   help="leave XLA's CUDA graphs on (the trainer's own program; the profiler "
+                        "then cannot name their kernels' instructions)")  # fmt: skip
     a = p.parse_args()
+    if not a.keep_command_buffers:  # before jax starts its backend
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_gpu_enable_command_buffer=".strip()
     import jax
 
     res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": []}
@@ -171,11 +187,13 @@ def main() -> None:
         print(f"{r['variant']} ({r['actor']} + {r['critic']}, {r['physics']} physics): wall "
               f"{r['wall_ms_per_iter']:.2f} ms, kernels {r['kernel_ms_per_iter']:.2f} ms (busy "
               f"{r['busy_fraction']:.2f}), {r['env_steps_per_s']:,.0f} env-steps/s, compile "
-              f"{r['compile_s']:.0f} s, {r['events_not_in_module']} of {r['events']} events "
-              "not in the module")  # fmt: skip
+              f"{r['compile_s']:.0f} s, command buffers {'on' if r['command_buffers'] else 'off'}, "
+              f"{r['events_not_in_module']} of {r['events']} events not in the module")  # fmt: skip
         for k, v in r["parts"].items():
             print(f"  {k:14} {v['ms_per_iter']:8.3f} ms  {100 * v['share']:5.1f}%  "
                   f"{v['events_per_iter']:6.1f} kernels")  # fmt: skip
+        for k, ms in r["not_in_module_top"].items():
+            print(f"    not in the module: {k} {ms:.3f} ms")
 
 
 if __name__ == "__main__":
