@@ -52,8 +52,10 @@ def train(
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env_vars)
         rc, err = r.returncode, r.stderr.strip()
         error = (err.splitlines()[-1] if err else f"exit {rc}") if rc else None
-    except subprocess.TimeoutExpired:
-        rc, error = -1, "timed out"
+    except subprocess.TimeoutExpired as e:  # keep the run's last words (its progress line)
+        tail = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else e.stderr
+        last = [x for x in (tail or "").replace("\r", "\n").splitlines() if x.strip()]
+        rc, error = -1, "timed out" + (f"; last stderr line: {last[-1].strip()}" if last else "")
     wall = time.perf_counter() - t
     return Trained(cmd, rc, wall, error, read_metrics(run_dir))
 

@@ -39,3 +39,12 @@ def test_runs_sharing_the_card_each_take_their_part_of_its_memory(tmp_path, monk
     T.train_all([("ant", tmp_path / str(i), []) for i in range(3)], parallel=3)
     T.train_all([("ant", tmp_path / "alone", [])], parallel=4)
     assert fractions == ["0.300"] * 3 + [None]  # alone: JAX's own default
+
+
+def test_a_run_past_its_timeout_reports_its_last_stderr_line(tmp_path, monkeypatch):
+    def fake_run(cmd, timeout, **kw):
+        raise T.subprocess.TimeoutExpired(cmd, timeout, stderr=b"compiling\r chunk 1/8 \n")
+
+    monkeypatch.setattr(T.subprocess, "run", fake_run)
+    t = T.train("ant", tmp_path / "r", timeout=1.0)
+    assert (t.rc, t.error) == (-1, "timed out; last stderr line: chunk 1/8")
