@@ -10,7 +10,16 @@ from typing import Any
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Locomotion on a GPU: thousands of envs, large batches, a few updates per vectorised step.
-    "ant": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),
+    # ant (d = 8): the paper's trace (`auto`: Hutchinson above d = 6) collapsed in 2 of 3 GPU
+    # runs of the default command; hutchinson2 (same cost) kept learning (BENCHMARKS.md, 2026-12-16,
+    # session 9; one seed). `--trace auto` gives the paper's.
+    "ant": dict(
+        num_envs=2048,
+        batch_size=8192,
+        updates_per_step=8,
+        total_steps=10_000_000,
+        trace="hutchinson2",
+    ),
     "halfcheetah": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),
     "hopper": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),
     "walker2d": dict(num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_000_000),

@@ -231,3 +231,10 @@ def test_a_crash_under_auto_chosen_warp_says_how_to_avoid_it(physics, noted, mon
         cli.main(["--env", "ant", "--preset", "smoke", "--physics", physics])
     notes = getattr(e.value, "__notes__", [])
     assert any("--physics jax" in n for n in notes) == noted
+
+
+def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
+    # the preset is a default like any other: a flag given on the command line wins
+    assert cli.parse(["--env", "ant"]).trace == "hutchinson2"
+    assert cli.parse(["--env", "ant", "--trace", "auto"]).trace == "auto"
+    assert cli.parse(["--env", "humanoid"]).trace == "auto"  # not measured there: the paper's
