@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
 
         initialize_distributed()  # several hosts: join before JAX starts its backend
         cfg = parse(argv)
+        compile_cache(cfg.compile_cache)
         if cfg.deterministic:
             _deterministic_xla()
         from fpdrl_mjx import train as train_mod
@@ -114,6 +115,42 @@ def main(argv: list[str] | None = None) -> int:
             )
         raise
     return 0
+
+
+def compile_cache(setting: str) -> str | None:
+    """Point JAX's persistent compilation cache where --compile-cache says; returns the folder
+    (None: off). auto is $JAX_COMPILATION_CACHE_DIR (JAX reads it itself), else
+    $FPDRL_MJX_CACHE/xla, else $XDG_CACHE_HOME/fpdrl_mjx/xla (~/.cache/...), and quietly off if
+    that cannot be created; a folder given by name must be usable."""
+    import jax
+
+    from fpdrl_mjx.config import ConfigError
+
+    if setting == "off":
+        path = None
+    elif setting == "auto":
+        path = jax.config.jax_compilation_cache_dir
+        if not path:
+            home = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
+            root = os.environ.get("FPDRL_MJX_CACHE") or os.path.join(home, "fpdrl_mjx")
+            path = os.path.join(root, "xla")
+    else:
+        path = os.path.expanduser(setting)
+    if path is not None:
+        try:
+            os.makedirs(path, exist_ok=True)
+            if not os.access(path, os.W_OK):
+                raise PermissionError(13, "not writable")
+        except OSError as e:
+            if setting != "auto":
+                raise ConfigError(f"--compile-cache: cannot use {path} ({e.strerror})") from None
+            path = None  # the default must never stop a run
+    if path != jax.config.jax_compilation_cache_dir:
+        from jax.experimental.compilation_cache import compilation_cache
+
+        jax.config.update("jax_compilation_cache_dir", path)
+        compilation_cache.reset_cache()  # JAX reads the setting once, at the first compile
+    return path
 
 
 def _deterministic_xla() -> None:

@@ -159,6 +159,10 @@ class Config:
     """With --eval-only: print the result as one JSON object."""
     video: str | None = None
     """With --eval-only: render one episode of the policy to this .mp4 file."""
+    compile_cache: str = "auto"
+    """JAX's persistent compilation cache (run.py): a later run of the same program loads it
+    instead of compiling it (CPU smoke train_chunk 48 -> 19 s). auto: $JAX_COMPILATION_CACHE_DIR
+    if set, else $FPDRL_MJX_CACHE/xla, else ~/.cache/fpdrl_mjx/xla; off: none; else the folder."""
 
     # --- derived values (functions, never stored) ---
     def buffer_per_env(self) -> int:
@@ -218,6 +222,7 @@ RUN_CONTROL = (
     "checkpoint_step",
     "json",
     "video",
+    "compile_cache",
 )
 
 # Fields a resumed run may not change: they set the shapes of the saved state or the task.

@@ -1,12 +1,16 @@
 """Shared test settings: CPU only, float32, quiet Brax warnings."""
 
 import os
+import tempfile
 import warnings
 
 import pytest
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+# run.py's default compilation cache (--compile-cache auto) goes here, not to ~/.cache: one
+# folder per test process, shared with the run.py processes the tests start
+os.environ.setdefault("FPDRL_MJX_CACHE", tempfile.mkdtemp(prefix="fpdrl-mjx-test-cache-"))
 warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
 
 
@@ -29,3 +33,18 @@ def jax_cache(tmp_path_factory):
     for n, v in old.items():
         jax.config.update(n, v)
     cc.reset_cache()
+
+
+@pytest.fixture(autouse=True)
+def _restore_compile_cache():
+    """An in-process `cli.main` points JAX's compilation cache at a folder for the rest of the
+    process; put back what the test found, so no other test compiles through it unasked."""
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    yield
+    if jax.config.jax_compilation_cache_dir != before:
+        from jax.experimental.compilation_cache import compilation_cache as cc
+
+        jax.config.update("jax_compilation_cache_dir", before)
+        cc.reset_cache()

@@ -238,3 +238,32 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert cli.parse(["--env", "ant"]).trace == "hutchinson2"
     assert cli.parse(["--env", "ant", "--trace", "auto"]).trace == "auto"
     assert cli.parse(["--env", "humanoid"]).trace == "auto"  # not measured there: the paper's
+
+
+# ------------------------------------------------------------------------ compilation cache
+
+
+def test_compile_cache_auto_off_and_a_named_folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("FPDRL_MJX_CACHE", str(tmp_path / "root"))
+    jax.config.update("jax_compilation_cache_dir", None)  # as a process without the env var
+    assert cli.compile_cache("auto") == str(tmp_path / "root" / "xla")
+    assert (tmp_path / "root" / "xla").is_dir()
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path / "root" / "xla")
+    assert cli.compile_cache("off") is None and jax.config.jax_compilation_cache_dir is None
+    assert cli.compile_cache(str(tmp_path / "mine")) == str(tmp_path / "mine")
+    # auto keeps a folder already chosen ($JAX_COMPILATION_CACHE_DIR is read by JAX itself)
+    assert cli.compile_cache("auto") == str(tmp_path / "mine")
+
+
+def test_compile_cache_default_never_stops_a_run_a_named_one_must_work(
+    tmp_path, monkeypatch, capsys
+):
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("FPDRL_MJX_CACHE", str(tmp_path / "file" / "root"))  # under a file
+    jax.config.update("jax_compilation_cache_dir", None)
+    assert cli.compile_cache("auto") is None  # off, quietly
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["--env", "point", "--compile-cache", "file/xla"]) == 2
+    line = error_line(capsys)
+    assert line.startswith("error: --compile-cache: cannot use file/xla"), line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # no run dir was made
