@@ -1,7 +1,9 @@
 """Run `run.py` in a subprocess and read back its metrics: shared by the bench scripts that train.
 
-The scripts call the trainer as a user does (a fresh process, its own compile), so their
-timings include nothing a user would not pay for and nothing left over from another variant.
+The scripts call the trainer as a user does (a fresh process), so their timings include
+nothing a user would not pay for and nothing left over from another variant. `train_all`
+compiles each run's programs while the run before it trains (run.py --compile-only): those runs
+load their programs from the compilation cache, and their compile_s is that load.
 """
 
 from __future__ import annotations
@@ -11,9 +13,7 @@ import os
 import statistics
 import subprocess
 import sys
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,23 +33,22 @@ class Trained:
     records: list[dict] = field(default_factory=list)
 
 
-def train(
-    env: str, run_dir: Path, *flags: str, timeout: float | None = None, share: int = 1
-) -> Trained:
+def command(env: str, run_dir: Path, *flags: str) -> list[str]:
+    """argv of `python run.py --env ENV --run-dir RUN_DIR FLAGS...`, without checkpoints."""
+    return [sys.executable, str(ROOT / "run.py"), "--env", env, "--run-dir", str(run_dir),
+            *NO_CHECKPOINTS, *flags]  # fmt: skip
+
+
+def train(env: str, run_dir: Path, *flags: str, timeout: float | None = None) -> Trained:
     """`python run.py --env ENV --run-dir RUN_DIR FLAGS...` (no checkpoints), timed start to exit.
 
-    A run killed by `timeout` keeps whatever metrics it had written (rc -1, error "timed out").
-    `share` > 1: the run shares its accelerator with that many processes, so it takes only its
-    part of the accelerator's memory (JAX would otherwise claim 75% of it in each).
+    A run killed by `timeout` keeps whatever metrics it had written (rc -1, error "timed out",
+    with the run's last stderr line).
     """
-    cmd = [sys.executable, str(ROOT / "run.py"), "--env", env, "--run-dir", str(run_dir),
-           *NO_CHECKPOINTS, *flags]  # fmt: skip
-    env_vars = dict(os.environ)
-    if share > 1:
-        env_vars.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / share:.3f}")
+    cmd = command(env, run_dir, *flags)
     t = time.perf_counter()
     try:
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env_vars)
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
         rc, err = r.returncode, r.stderr.strip()
         error = (err.splitlines()[-1] if err else f"exit {rc}") if rc else None
     except subprocess.TimeoutExpired as e:  # keep the run's last words (its progress line)
@@ -60,35 +59,46 @@ def train(
     return Trained(cmd, rc, wall, error, read_metrics(run_dir))
 
 
+def precompile(env: str, run_dir: Path, *flags: str) -> subprocess.Popen:
+    """Start `run.py ... --compile-only` for a run to come: it compiles that run's programs into
+    JAX's persistent compilation cache (the same folder: same environment) and exits, so the run
+    itself loads them. It takes device memory as it needs it, beside a run that holds JAX's
+    usual 75%, and writes nothing to RUN_DIR."""
+    env_vars = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    return subprocess.Popen([*command(env, run_dir, *flags), "--compile-only"], env=env_vars,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+
+
 def train_all(
-    jobs: list[tuple[str, Path, list[str]]],
-    *,
-    parallel: int = 1,
-    timeout: float | None = None,
-    done=None,
-) -> list[Trained]:
-    """`train(env, run_dir, *flags)` for each job, at most `parallel` processes at once on the
-    one accelerator; results in the jobs' order, `done(i, trained)` called as each one ends.
-
-    Several runs at once trade each run's speed for the total: one compiles (on the host) while
-    another trains, and the small kernels of 2048-env programs leave the GPU idle between them.
-    Their env-steps/s then measure a shared card, not a run alone: use parallel=1 for timings.
-    """
-    if parallel < 1:
-        raise ValueError(f"parallel must be >= 1, got {parallel}")
-    share = min(parallel, len(jobs))
-    lock = threading.Lock()  # `done` runs one at a time (it may write a shared file)
-
-    def one(i: int) -> Trained:
-        env, run_dir, flags = jobs[i]
-        t = train(env, run_dir, *flags, timeout=timeout, share=share)
+    jobs: list[tuple[str, Path, list[str]]], *, timeout: float | None = None,
+    precompile_next: bool = True, done=None,
+) -> list[Trained]:  # fmt: skip
+    """`train(env, run_dir, *flags)` for each job, one at a time; `done(i, trained)` is called
+    as each ends. With `precompile_next`, job i+1's programs compile (`precompile`) while job i
+    trains: a run's compile is host work (~110 s for FP-DRL on ant, against ~15 s to load it
+    from the cache), which the card would otherwise wait out once per job. Only one run trains
+    at a time, so each run's env-steps/s is still its own (six training processes at once on
+    one H100 got none through its first chunk in 575 s, 2026-12-16)."""
+    out: list[Trained] = []
+    pending: subprocess.Popen | None = None
+    for i, (env, run_dir, flags) in enumerate(jobs):
+        if pending is not None:  # job i's own compile: let it finish rather than start over
+            try:
+                pending.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                pending.kill()
+                pending.wait()
+        pending = None
+        if precompile_next and i + 1 < len(jobs):
+            pending = precompile(*jobs[i + 1][:2], *jobs[i + 1][2])
+        t = train(env, run_dir, *flags, timeout=timeout)
+        out.append(t)
         if done is not None:
-            with lock:
-                done(i, t)
-        return t
-
-    with ThreadPoolExecutor(max_workers=max(share, 1)) as pool:
-        return list(pool.map(one, range(len(jobs))))
+            done(i, t)
+    if pending is not None:
+        pending.kill()
+        pending.wait()
+    return out
 
 
 def refuse_taken(parser, *run_dirs: Path) -> None:

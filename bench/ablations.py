@@ -47,12 +47,10 @@ def main() -> int:
     p.add_argument("--extra", default="", help="flags passed to every run")
     p.add_argument("--out-dir", type=Path, default=Path("ablations"))
     p.add_argument("--timeout-s", type=float, default=None, help="per variant")
-    p.add_argument("--parallel", type=int, default=1,
-                   help="variants trained at once on the one accelerator (their returns are "
-                        "unchanged; their wall-clock is then a shared card's)")  # fmt: skip
+    p.add_argument("--no-precompile", action="store_true",
+                   help="let each run compile its own programs (default: the next run's compile "
+                        "happens while the one before it trains)")  # fmt: skip
     a = p.parse_args()
-    if a.parallel < 1:
-        p.error(f"--parallel must be >= 1, got {a.parallel}")
     refuse_taken(p, *(a.out_dir / v for v in a.variants))
     a.out_dir.mkdir(parents=True, exist_ok=True)
     eval_every = a.eval_every or max(a.total_steps // 20, 1)
@@ -65,13 +63,12 @@ def main() -> int:
 
     def record(i: int, t) -> None:  # written as each variant ends: a call cut short keeps those
         row = {"variant": a.variants[i], "rc": t.rc, "wall_s": t.wall_s, "cmd": t.cmd,
-               "parallel": a.parallel, **({"error": t.error} if t.rc else {})}  # fmt: skip
+               **({"error": t.error} if t.rc else {})}  # fmt: skip
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "cmd"}), flush=True)
         (a.out_dir / "ablations.json").write_text(json.dumps(rows, indent=1))
 
-    train_all(jobs, parallel=a.parallel, timeout=a.timeout_s, done=record)
-    rows.sort(key=lambda r: a.variants.index(r["variant"]))
+    train_all(jobs, timeout=a.timeout_s, precompile_next=not a.no_precompile, done=record)
 
     from fpdrl_mjx import plot, report
 

@@ -31,10 +31,10 @@ case "${1:-1}" in
   5)  # issues 7 and 6: 3 seeds vmapped vs 3 sequential runs; cost of --deterministic
       timeout 590 python bench/seeds.py --env ant --num-envs 2048 --total-steps 524288 \
         --out "$OUT"/seeds.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
-  6)  # issue 9: the ablations on halfcheetah (several calls' worth: pass a subset of variants),
-      # PARALLEL of them at once on the card (returns unchanged; one compiles while others train)
+  6)  # issue 9: the ablations on halfcheetah (several calls' worth: pass a subset of variants);
+      # one trains at a time while the next one compiles (run.py --compile-only)
       timeout 590 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
-        --eval-every "${EVAL:-262144}" --parallel "${PARALLEL:-1}" --timeout-s 575 \
+        --eval-every "${EVAL:-262144}" --timeout-s 575 \
         --num-envs "${NUM_ENVS:-2048}" --extra "${EXTRA:-}" \
         --variants ${VARIANTS:-fpdrl sac} --out-dir "$OUT"/abl 2>&1 | grep -v -iE "warn|warp" | tail -20 ;;
   7)  # issue 10: MJX's Warp implementation (carry .wp1 with .whl, then .wp2, in two warm calls,
@@ -64,7 +64,7 @@ case "${1:-1}" in
       # seed each: whole-loop speed, returns, and whether entropy_true stays near the target
       # (BENCHMARKS.md, the probe's findings 4-7); two values fit a call: TRACES=logdet another
       timeout 590 python bench/parity.py --env ant --num-envs 2048 --total-steps "${STEPS:-1572864}" \
-        --seeds 1 --parallel "${PARALLEL:-1}" --flag trace --values ${TRACES:-hutchinson hutchinson2} \
+        --seeds 1 --flag trace --values ${TRACES:-hutchinson hutchinson2} \
         --extra "--eval-every 524288" \
         --out "$OUT"/trace_ant.json 2>&1 | grep -v -iE "warn|warp" | tail -8 ;;
   11) # issue 4: where the whole loop's time goes, part by part (a profile of one chunk of

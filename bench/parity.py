@@ -60,26 +60,20 @@ def main() -> int:
     p.add_argument("--values", nargs="+", default=["jax", "warp"])
     p.add_argument("--extra", default="", help="flags passed to every run (before the others)")
     p.add_argument("--out", type=Path, default=Path("parity.json"))
-    p.add_argument("--parallel", type=int, default=1,
-                   help="values trained at once on the one accelerator (their returns are "
-                        "unchanged; their env-steps/s are then a shared card's)")  # fmt: skip
+    p.add_argument("--no-precompile", action="store_true",
+                   help="let each run compile its own programs (default: the next run's compile "
+                        "happens while the one before it trains)")  # fmt: skip
     a = p.parse_args()
-    if a.parallel < 1:
-        p.error(f"--parallel must be >= 1, got {a.parallel}")
     rows: list[dict] = []
 
     def record(i: int, t: Trained) -> None:  # after each value: a call cut short keeps those
-        rows.append({**summary(a.values[i], t), "parallel": a.parallel})
+        rows.append(summary(a.values[i], t))
         a.out.write_text(json.dumps({"flag": a.flag, "rows": rows}, indent=1))
 
     with tempfile.TemporaryDirectory() as tmp:
         jobs = [(a.env, Path(tmp) / v, flags(a, v)) for v in a.values]
-        train_all(jobs, parallel=a.parallel, done=record)
-    rows.sort(key=lambda r: a.values.index(r["value"]))
-    shared = f", {a.parallel} at once (env-steps/s of a shared card)" if a.parallel > 1 else ""
-    print(
-        f"\n{a.env}, {a.num_envs} envs, {a.total_steps} steps, {a.seeds} seeds, --{a.flag}{shared}"
-    )
+        train_all(jobs, precompile_next=not a.no_precompile, done=record)
+    print(f"\n{a.env}, {a.num_envs} envs, {a.total_steps} steps, {a.seeds} seeds, --{a.flag}")
     w = max(len(v) for v in a.values)
     for r in rows:
         if "error" in r:

@@ -87,13 +87,19 @@ def main(argv: list[str] | None = None) -> int:
 
         initialize_distributed()  # several hosts: join before JAX starts its backend
         cfg = parse(argv)
-        compile_cache(cfg.compile_cache)
+        cache = compile_cache(cfg.compile_cache)
+        if cfg.compile_only and cache is None:
+            raise ConfigError("--compile-only: no compilation cache folder could be made")
         if cfg.deterministic:
             _deterministic_xla()
         from fpdrl_mjx import train as train_mod
 
         auto_warp = cfg.physics == "auto" and train_mod.check(cfg).physics == "warp"
-        if cfg.eval_only:
+        if cfg.compile_only:
+            out = train_mod.compile_only(cfg)
+            times = ", ".join(f"{k.removesuffix('_s')} in {v:.1f} s" for k, v in out.items())
+            print(f"compiled {times}, into {cache}")
+        elif cfg.eval_only:
             out = train_mod.evaluate_checkpoint(cfg)
             print(json.dumps(out) if cfg.json else _format_eval(out))
         else:

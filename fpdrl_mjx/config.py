@@ -159,6 +159,10 @@ class Config:
     """With --eval-only: print the result as one JSON object."""
     video: str | None = None
     """With --eval-only: render one episode of the policy to this .mp4 file."""
+    compile_only: bool = False
+    """Compile the training (and eval) programs into the compilation cache, then exit: nothing
+    is written to a run dir and no memory is taken for the state; a later run of the same
+    config (on the same kind of device) then loads them instead of compiling."""
     compile_cache: str = "auto"
     """JAX's persistent compilation cache (run.py): a later run of the same program loads it
     instead of compiling it (CPU smoke train_chunk 48 -> 19 s). auto: $JAX_COMPILATION_CACHE_DIR
@@ -222,6 +226,7 @@ RUN_CONTROL = (
     "checkpoint_step",
     "json",
     "video",
+    "compile_only",
     "compile_cache",
 )
 
@@ -335,4 +340,12 @@ def validate(
         on = getattr(cfg, f) not in (None, False)
         need(not on or cfg.restore is not None, f, "to be used with --restore RUN_DIR")
     need(cfg.video is None or cfg.eval_only, "video", "to be used with --eval-only")
+    need(
+        not (cfg.compile_only and cfg.eval_only), "compile_only", "not to be used with --eval-only"
+    )
+    need(
+        not (cfg.compile_only and cfg.compile_cache == "off"),
+        "compile_only",
+        "a compilation cache to fill (not --compile-cache off)",
+    )
     need(cfg.video is None or cfg.video.endswith(".mp4"), "video", "a path ending in .mp4")

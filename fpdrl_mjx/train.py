@@ -352,6 +352,26 @@ class _NoWriter:
         pass
 
 
+def compile_only(cfg: Config) -> dict[str, Any]:
+    """--compile-only: compile this config's train_chunk and eval programs (into JAX's
+    persistent compilation cache, which the caller has pointed somewhere) and return their
+    compile times; no run dir, and no device memory for the state (the programs are lowered for
+    its shapes and layout, which a fresh run and a resume also have: the same programs)."""
+    cfg = check(cfg)
+    env = make_env(cfg)
+    programs = loop.build(cfg, env)
+    state = abstract_state(programs, init_key(cfg))
+    t = time.perf_counter()
+    programs.train_chunk.lower(state).compile()
+    out: dict[str, Any] = {"train_chunk_s": time.perf_counter() - t}
+    if cfg.eval_episodes > 0:
+        t = time.perf_counter()
+        eval_fn = make_eval_fn(cfg, env, programs)
+        eval_fn.lower(state.learner.actor, state.obs_norm, eval_key(cfg, 0)).compile()
+        out["eval_s"] = time.perf_counter() - t
+    return out
+
+
 def abstract_state(programs: loop.Programs, k_init: jax.Array) -> Any:
     """The TrainState's shapes with this run's mesh layout: a restore target (a checkpoint
     written on N devices restores onto this run's M)."""

@@ -51,6 +51,10 @@ FLAG_ERRORS = {
     "eval-only-without-restore": (["--eval-only"], "--eval-only"),
     "more-devices-than-visible": (["--num-devices", "64"], "--num-devices"),
     "num-devices-0": (["--num-devices", "0"], "--num-devices"),
+    "compile-only-without-a-cache": (
+        ["--compile-only", "--compile-cache", "off"],
+        "--compile-only",
+    ),
 }
 
 

@@ -396,3 +396,21 @@ def test_sigterm_saves_exits_0_and_a_resume_without_the_buffer_refills_it(
     iters = last // cfg.num_envs
     assert int(c.state.learner.num_updates) == cfg.updates_per_step * ((iters - 15) + 1)
     assert math.isfinite(c.records[-1]["critic_loss"]) and math.isfinite(c.last_eval["eval_return"])
+
+
+# ---------------------------------------------------------------------------- --compile-only
+
+
+def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(tmp_path, jax_cache):
+    def programs() -> set[str]:  # cache entries of the two programs a run compiles
+        return {p.name for p in jax_cache.iterdir() if p.name.startswith(("jit_train_chunk",
+                                                                          "jit_run"))}  # fmt: skip
+
+    cfg = pcfg(tmp_path / "run", gamma=0.9)  # a program no other test compiles
+    before = programs()
+    times = train.compile_only(cfg)
+    filled = programs() - before
+    assert sorted(n.split("-")[0] for n in filled) == ["jit_run", "jit_train_chunk"]
+    assert set(times) == {"train_chunk_s", "eval_s"} and not (tmp_path / "run").exists()
+    train.train(cfg, quiet=True)  # the same config: both programs come from the cache
+    assert programs() == before | filled
