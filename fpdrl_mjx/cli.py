@@ -12,6 +12,7 @@ from pathlib import Path
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+DEFAULT_CACHE_BYTES = 4 << 30  # --compile-cache auto's own folder keeps the newest 4 GiB
 
 
 def _pre_parse(argv: list[str]) -> argparse.Namespace:
@@ -127,7 +128,8 @@ def compile_cache(setting: str) -> str | None:
     """Point JAX's persistent compilation cache where --compile-cache says; returns the folder
     (None: off). auto is $JAX_COMPILATION_CACHE_DIR (JAX reads it itself), else
     $FPDRL_MJX_CACHE/xla, else $XDG_CACHE_HOME/fpdrl_mjx/xla (~/.cache/...), and quietly off if
-    that cannot be created; a folder given by name must be usable."""
+    that cannot be created; a folder given by name must be usable. In the last two, JAX evicts
+    the least recently used programs past DEFAULT_CACHE_BYTES (unless its own limit is set)."""
     import jax
 
     from fpdrl_mjx.config import ConfigError
@@ -140,6 +142,8 @@ def compile_cache(setting: str) -> str | None:
             home = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
             root = os.environ.get("FPDRL_MJX_CACHE") or os.path.join(home, "fpdrl_mjx")
             path = os.path.join(root, "xla")
+            if jax.config.jax_compilation_cache_max_size == -1:  # our folder: bounded (LRU)
+                jax.config.update("jax_compilation_cache_max_size", DEFAULT_CACHE_BYTES)
     else:
         path = os.path.expanduser(setting)
     if path is not None:

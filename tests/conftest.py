@@ -41,10 +41,12 @@ def _restore_compile_cache():
     process; put back what the test found, so no other test compiles through it unasked."""
     import jax
 
-    before = jax.config.jax_compilation_cache_dir
+    names = ("jax_compilation_cache_dir", "jax_compilation_cache_max_size")
+    before = {n: getattr(jax.config, n) for n in names}
     yield
-    if jax.config.jax_compilation_cache_dir != before:
+    if any(getattr(jax.config, n) != v for n, v in before.items()):
         from jax.experimental.compilation_cache import compilation_cache as cc
 
-        jax.config.update("jax_compilation_cache_dir", before)
+        for n, v in before.items():
+            jax.config.update(n, v)
         cc.reset_cache()

@@ -250,7 +250,9 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
 def test_compile_cache_auto_off_and_a_named_folder(tmp_path, monkeypatch):
     monkeypatch.setenv("FPDRL_MJX_CACHE", str(tmp_path / "root"))
     jax.config.update("jax_compilation_cache_dir", None)  # as a process without the env var
+    jax.config.update("jax_compilation_cache_max_size", -1)  # JAX's default (conftest restores)
     assert cli.compile_cache("auto") == str(tmp_path / "root" / "xla")
+    assert jax.config.jax_compilation_cache_max_size == cli.DEFAULT_CACHE_BYTES  # bounded
     assert (tmp_path / "root" / "xla").is_dir()
     assert jax.config.jax_compilation_cache_dir == str(tmp_path / "root" / "xla")
     assert cli.compile_cache("off") is None and jax.config.jax_compilation_cache_dir is None
