@@ -24,8 +24,11 @@ case "${1:-1}" in
         | grep -v -iE "warn|warp" | tail -14 ;;
   4)  # issue 4: eval return against wall-clock, ours vs Brax PPO vs Brax SAC: two trainers of
       # 4 minutes a call (compile included), e.g. TRAINERS="ours brax_ppo", then TRAINERS=brax_sac;
-      # put together after with bench/learning.py --merge A/learning.json B/learning.json --trainers
+      # put together after with bench/learning.py --merge A/learning.json B/learning.json --trainers;
+      # OURS_FLAGS tries other settings for ours (e.g. "--batch-size 2048": the loop is bound by
+      # the flow's updates/s, 91 at batch 8192 on an H100, so smaller batches buy more updates)
       timeout 590 python bench/learning.py --env ant --minutes "${MINUTES:-4}" \
+        --ours-flags "--eval-every 524288 ${OURS_FLAGS:-}" \
         --trainers ${TRAINERS:-ours brax_ppo} --out-dir "$OUT"/learn 2>&1 \
         | grep -v -iE "warn|warp" | tail -12 ;;
   5)  # issues 7 and 6: 3 seeds vmapped vs 3 sequential runs; cost of --deterministic
