@@ -77,8 +77,10 @@ def train_all(
     as each ends. With `precompile_next`, job i+1's programs compile (`precompile`) while job i
     trains: a run's compile is host work (~110 s for FP-DRL on ant, against ~15 s to load it
     from the cache), which the card would otherwise wait out once per job. Only one run trains
-    at a time, so each run's env-steps/s is still its own (six training processes at once on
-    one H100 got none through its first chunk in 575 s, 2026-12-16)."""
+    at a time (six training processes at once on one H100 got none through its first chunk in
+    575 s, 2026-12-16), but a precompiled run's kernels were autotuned beside another run's
+    work, so its env-steps/s may differ from a quiet compile's: time with precompile_next off
+    (or bench/throughput.py) where speed is the measurement."""
     out: list[Trained] = []
     pending: subprocess.Popen | None = None
     for i, (env, run_dir, flags) in enumerate(jobs):

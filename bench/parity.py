@@ -62,7 +62,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=Path("parity.json"))
     p.add_argument("--no-precompile", action="store_true",
                    help="let each run compile its own programs (default: the next run's compile "
-                        "happens while the one before it trains)")  # fmt: skip
+                        "happens while the one before it trains; its kernels are then autotuned "
+                        "beside that run, so for env-steps/s comparisons pass this)")  # fmt: skip
     a = p.parse_args()
     rows: list[dict] = []
 

@@ -142,8 +142,8 @@ def compile_cache(setting: str) -> str | None:
             home = os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")
             root = os.environ.get("FPDRL_MJX_CACHE") or os.path.join(home, "fpdrl_mjx")
             path = os.path.join(root, "xla")
-            if jax.config.jax_compilation_cache_max_size == -1:  # our folder: bounded (LRU)
-                jax.config.update("jax_compilation_cache_max_size", DEFAULT_CACHE_BYTES)
+            if jax.config.jax_compilation_cache_max_size == -1 and _has_filelock():
+                jax.config.update("jax_compilation_cache_max_size", DEFAULT_CACHE_BYTES)  # LRU
     else:
         path = os.path.expanduser(setting)
     if path is not None:
@@ -161,6 +161,14 @@ def compile_cache(setting: str) -> str | None:
         jax.config.update("jax_compilation_cache_dir", path)
         compilation_cache.reset_cache()  # JAX reads the setting once, at the first compile
     return path
+
+
+def _has_filelock() -> bool:
+    """JAX bounds its cache only with `filelock` installed (a dependency; an environment built
+    without it, e.g. from carried wheels, gets an unbounded cache rather than a failed run)."""
+    import importlib.util
+
+    return importlib.util.find_spec("filelock") is not None
 
 
 def _deterministic_xla() -> None:

@@ -165,7 +165,7 @@ class Config:
     config (on the same kind of device) then loads them instead of compiling."""
     compile_cache: str = "auto"
     """JAX's persistent compilation cache (run.py): a later run of the same program loads it
-    instead of compiling it (CPU smoke train_chunk 48 -> 19 s). auto: $JAX_COMPILATION_CACHE_DIR
+    instead of compiling it (CPU smoke train_chunk 59 -> 13 s). auto: $JAX_COMPILATION_CACHE_DIR
     if set, else $FPDRL_MJX_CACHE/xla, else ~/.cache/fpdrl_mjx/xla; off: none; else the folder."""
 
     # --- derived values (functions, never stored) ---

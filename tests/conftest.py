@@ -1,6 +1,8 @@
 """Shared test settings: CPU only, float32, quiet Brax warnings."""
 
+import atexit
 import os
+import shutil
 import tempfile
 import warnings
 
@@ -10,7 +12,9 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 # run.py's default compilation cache (--compile-cache auto) goes here, not to ~/.cache: one
 # folder per test process, shared with the run.py processes the tests start
-os.environ.setdefault("FPDRL_MJX_CACHE", tempfile.mkdtemp(prefix="fpdrl-mjx-test-cache-"))
+if "FPDRL_MJX_CACHE" not in os.environ:
+    os.environ["FPDRL_MJX_CACHE"] = tempfile.mkdtemp(prefix="fpdrl-mjx-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["FPDRL_MJX_CACHE"], ignore_errors=True)
 warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
 
 
