@@ -406,7 +406,8 @@ def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(tmp_path
         return {p.name for p in jax_cache.iterdir() if p.name.startswith(("jit_train_chunk",
                                                                           "jit_run"))}  # fmt: skip
 
-    cfg = pcfg(tmp_path / "run", gamma=0.9)  # a program no other test compiles
+    # programs no other test of this module compiles (K changes the eval's program too)
+    cfg = pcfg(tmp_path / "run", flow_steps=3)
     before = programs()
     times = train.compile_only(cfg)
     filled = programs() - before
