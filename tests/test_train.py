@@ -401,7 +401,9 @@ def test_sigterm_saves_exits_0_and_a_resume_without_the_buffer_refills_it(
 # ---------------------------------------------------------------------------- --compile-only
 
 
-def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(tmp_path, jax_cache):
+def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(
+    tmp_path, jax_cache, capsys
+):
     def programs() -> set[str]:  # cache entries of the two programs a run compiles
         return {p.name for p in jax_cache.iterdir() if p.name.startswith(("jit_train_chunk",
                                                                           "jit_run"))}  # fmt: skip
@@ -415,3 +417,8 @@ def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(tmp_path
     assert set(times) == {"train_chunk_s", "eval_s"} and not (tmp_path / "run").exists()
     train.train(cfg, quiet=True)  # the same config: both programs come from the cache
     assert programs() == before | filled
+    # and from the command line: one line that says what was compiled, and where to
+    assert cli.main([*flags(cfg), "--compile-only"]) == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("compiled train_chunk in ") and "eval in " in out, out
+    assert out.endswith(f", into {jax_cache}") and programs() == before | filled
