@@ -35,11 +35,14 @@ case "${1:-1}" in
       timeout 590 python bench/seeds.py --env ant --num-envs 2048 --total-steps 524288 \
         --out "$OUT"/seeds.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
   6)  # issue 9: the ablations on halfcheetah (several calls' worth: pass a subset of variants);
-      # one trains at a time while the next one compiles (run.py --compile-only)
-      timeout 590 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
-        --eval-every "${EVAL:-262144}" --timeout-s 575 \
+      # one trains at a time while the next one compiles (run.py --compile-only); the run dirs
+      # come back as one archive (a call returns at most 8 files), made even when cut short;
+      # put calls together here with `python -m fpdrl_mjx.report` / `.plot` on all run dirs
+      timeout 570 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
+        --eval-every "${EVAL:-262144}" --timeout-s 560 \
         --num-envs "${NUM_ENVS:-2048}" --extra "${EXTRA:-}" \
-        --variants ${VARIANTS:-fpdrl sac} --out-dir "$OUT"/abl 2>&1 | grep -v -iE "warn|warp" | tail -20 ;;
+        --variants ${VARIANTS:-fpdrl sac} --out-dir /tmp/abl 2>&1 | grep -v -iE "warn|warp" | tail -20
+      tar -czf "$OUT"/abl.tgz -C /tmp --exclude checkpoints --exclude tb abl ;;
   7)  # issue 10: MJX's Warp implementation (carry .wp1 with .whl, then .wp2, in two warm calls,
       # see bench/fetch_warp.sh): raw stepping, ours on JAX vs ours on Warp in the same call,
       # then a short FP-DRL training run on Warp
