@@ -92,14 +92,12 @@ def train_all(
                 pending.wait()
         pending = None
         if precompile_next and i + 1 < len(jobs):
-            pending = precompile(*jobs[i + 1][:2], *jobs[i + 1][2])
+            next_env, next_dir, next_flags = jobs[i + 1]
+            pending = precompile(next_env, next_dir, *next_flags)
         t = train(env, run_dir, *flags, timeout=timeout)
         out.append(t)
         if done is not None:
             done(i, t)
-    if pending is not None:
-        pending.kill()
-        pending.wait()
     return out
 
 

@@ -89,8 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         initialize_distributed()  # several hosts: join before JAX starts its backend
         cfg = parse(argv)
         cache = compile_cache(cfg.compile_cache)
-        if cfg.compile_only and cache is None:
-            raise ConfigError("--compile-only: no compilation cache folder could be made")
+        if cfg.compile_only and cache is None:  # --compile-cache off, or no folder could be made
+            raise ConfigError("--compile-only: needs a compilation cache to fill (none is on)")
         if cfg.deterministic:
             _deterministic_xla()
         from fpdrl_mjx import train as train_mod
@@ -149,11 +149,12 @@ def compile_cache(setting: str) -> str | None:
     if path is not None:
         try:
             os.makedirs(path, exist_ok=True)
-            if not os.access(path, os.W_OK):
-                raise PermissionError(13, "not writable")
+            problem = None if os.access(path, os.W_OK) else "not writable"
         except OSError as e:
-            if setting != "auto":
-                raise ConfigError(f"--compile-cache: cannot use {path} ({e.strerror})") from None
+            problem = e.strerror
+        if problem is not None and setting != "auto":
+            raise ConfigError(f"--compile-cache: cannot use {path} ({problem})")
+        if problem is not None:
             path = None  # the default must never stop a run
     if path != jax.config.jax_compilation_cache_dir:
         from jax.experimental.compilation_cache import compilation_cache

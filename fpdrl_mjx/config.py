@@ -343,9 +343,4 @@ def validate(
     need(
         not (cfg.compile_only and cfg.eval_only), "compile_only", "not to be used with --eval-only"
     )
-    need(
-        not (cfg.compile_only and cfg.compile_cache == "off"),
-        "compile_only",
-        "a compilation cache to fill (not --compile-cache off)",
-    )
     need(cfg.video is None or cfg.video.endswith(".mp4"), "video", "a path ending in .mp4")
