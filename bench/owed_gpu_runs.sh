@@ -39,7 +39,7 @@ case "${1:-1}" in
       # come back as one archive (a call returns at most 8 files), made even when cut short;
       # put calls together here with `python -m fpdrl_mjx.report` / `.plot` on all run dirs
       timeout 570 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
-        --eval-every "${EVAL:-262144}" --timeout-s 560 \
+        --eval-every "${EVAL:-262144}" --timeout-s "${VTIMEOUT:-560}" \
         --num-envs "${NUM_ENVS:-2048}" --extra "${EXTRA:-}" \
         --variants ${VARIANTS:-fpdrl sac} --out-dir /tmp/abl 2>&1 | grep -v -iE "warn|warp" | tail -20
       tar -czf "$OUT"/abl.tgz -C /tmp --exclude checkpoints --exclude tb abl ;;
