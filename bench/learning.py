@@ -93,8 +93,31 @@ def run_brax(algo: str, a: argparse.Namespace) -> list[dict]:
     return [json.loads(ln[6:]) for ln in out.splitlines() if ln.startswith("POINT ")]
 
 
+def load_curves(path: Path, env: str) -> dict[str, list[dict]]:
+    """The curves of an earlier call's learning.json, checked: the same env, and each point a
+    wall-clock time with an eval return (or None); ValueError says what is wrong."""
+    try:
+        saved = json.loads(path.read_text())
+        curves, saved_env = saved["curves"], saved["args"]["env"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"not a learning.json ({type(e).__name__}: {e})") from None
+    if saved_env != env:
+        raise ValueError(f"its runs are on {saved_env!r}, this call's on {env!r}")
+    num = (int, float)
+    for name, pts in curves.items():
+        ok = isinstance(pts, list) and all(
+            isinstance(q, dict) and isinstance(q.get("wall_s"), num)
+            and (q.get("eval_return") is None or isinstance(q["eval_return"], num))
+            for q in pts
+        )  # fmt: skip
+        if not ok:
+            raise ValueError(f"curve {name!r} is not a list of {{wall_s, eval_return}} points")
+    return curves
+
+
 def return_by(points: list[dict], minutes: float) -> float | None:
-    done = [p["eval_return"] for p in points if p["wall_s"] <= 60 * minutes and p["eval_return"]]
+    done = [q["eval_return"] for q in points
+            if q["wall_s"] <= 60 * minutes and q["eval_return"] is not None]  # fmt: skip
     return max(done) if done else None
 
 
@@ -147,9 +170,12 @@ def main() -> int:
     curves = {}
     for f in a.merge:
         try:
-            curves.update(json.loads(f.read_text())["curves"])
-        except (OSError, ValueError, KeyError) as e:
-            p.error(f"--merge {f}: not a learning.json ({e})")
+            merged = load_curves(f, a.env)
+        except ValueError as e:
+            p.error(f"--merge {f}: {e}")
+        if taken := sorted(set(merged) & (set(curves) | set(a.trainers))):
+            p.error(f"--merge {f}: {', '.join(taken)} given twice (an earlier file or --trainers)")
+        curves.update(merged)
     args = {**vars(a), "out_dir": str(a.out_dir), "merge": [str(f) for f in a.merge]}
     out = a.out_dir / "learning.json"
     save = lambda: out.write_text(json.dumps({"args": args, "curves": curves}, indent=1))

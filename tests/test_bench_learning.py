@@ -1,0 +1,53 @@
+"""bench/learning.py's merge of earlier calls' curves: what it accepts and what it refuses."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import learning as L  # noqa: E402
+
+
+def write(path, env="ant", curves=None):
+    pts = [{"wall_s": 30.0, "env_steps": 1, "eval_return": None},
+           {"wall_s": 90, "env_steps": 2, "eval_return": 0.0}]  # fmt: skip
+    path.write_text(json.dumps({"args": {"env": env}, "curves": curves or {"brax_ppo": pts}}))
+    return path
+
+
+def test_merge_loads_a_learning_json_and_a_zero_return_counts(tmp_path):
+    curves = L.load_curves(write(tmp_path / "a.json"), "ant")
+    assert list(curves) == ["brax_ppo"] and len(curves["brax_ppo"]) == 2
+    assert L.return_by(curves["brax_ppo"], 2) == 0.0  # 0.0 is a return, None is not
+    assert L.return_by(curves["brax_ppo"], 1) is None
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("{", "not a learning.json"),
+        (json.dumps({"curves": {}}), "not a learning.json"),
+        (json.dumps({"args": {"env": "humanoid"}, "curves": {}}), "on 'humanoid'"),
+        (json.dumps({"args": {"env": "ant"}, "curves": {"x": [{"wall_s": "1"}]}}), "curve 'x'"),
+        (json.dumps({"args": {"env": "ant"}, "curves": {"x": {"wall_s": 1}}}), "curve 'x'"),
+    ],
+)
+def test_merge_refuses_what_is_not_a_curve_of_this_env(tmp_path, content, message):
+    f = tmp_path / "bad.json"
+    f.write_text(content)
+    with pytest.raises(ValueError, match=message):
+        L.load_curves(f, "ant")
+
+
+def test_merge_refuses_a_trainer_given_twice(tmp_path, monkeypatch, capsys):
+    a, b = write(tmp_path / "a.json"), write(tmp_path / "b.json")
+    argv = ["learning.py", "--env", "ant", "--merge", str(a), str(b), "--trainers",
+            "--out-dir", str(tmp_path / "out")]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as e:
+        L.main()
+    assert e.value.code == 2
+    assert f"--merge {b}: brax_ppo given twice" in capsys.readouterr().err
