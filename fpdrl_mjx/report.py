@@ -219,7 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point; returns the process exit status."""
     parser = argparse.ArgumentParser(
         prog="python -m fpdrl_mjx.report",
-        description="Print the paper's metric (best eval return in the last 10%% of training, "
+        description="Print the paper's metric (best eval return in the last 10% of training, "
         "mean ± std over seeds) for run dirs, as a Markdown table.",
     )
     parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
