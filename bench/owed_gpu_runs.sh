@@ -38,11 +38,16 @@ case "${1:-1}" in
       # one trains at a time while the next one compiles (run.py --compile-only); the run dirs
       # come back as one archive (a call returns at most 8 files), made even when cut short;
       # put calls together here with `python -m fpdrl_mjx.report` / `.plot` on all run dirs
-      timeout 570 python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
+      # (a snapshot every 30 s too, so a call cut short by the device's own limit returns the
+      # variants done; ABL_TIMEOUT bounds the whole block, VTIMEOUT each variant)
+      snap() { tar -czf /tmp/abl.part.tgz -C /tmp --exclude checkpoints --exclude tb abl 2>/dev/null \
+        && mv /tmp/abl.part.tgz "$OUT"/abl.tgz; }
+      (while sleep 30; do snap; done) & snapper=$!
+      timeout "${ABL_TIMEOUT:-570}" python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
         --eval-every "${EVAL:-262144}" --timeout-s "${VTIMEOUT:-560}" \
         --num-envs "${NUM_ENVS:-2048}" --extra "${EXTRA:-}" \
         --variants ${VARIANTS:-fpdrl sac} --out-dir /tmp/abl 2>&1 | grep -v -iE "warn|warp" | tail -20
-      tar -czf "$OUT"/abl.tgz -C /tmp --exclude checkpoints --exclude tb abl ;;
+      kill "$snapper"; wait "$snapper" 2>/dev/null; snap ;;
   7)  # issue 10: MJX's Warp implementation (carry .wp1 with .whl, then .wp2, in two warm calls,
       # see bench/fetch_warp.sh): raw stepping, ours on JAX vs ours on Warp in the same call,
       # then a short FP-DRL training run on Warp
