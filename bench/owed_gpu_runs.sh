@@ -42,6 +42,8 @@ case "${1:-1}" in
       # variants done; ABL_TIMEOUT bounds the whole block, VTIMEOUT each variant)
       snap() { tar -czf /tmp/abl.part.tgz -C /tmp --exclude checkpoints --exclude tb abl 2>/dev/null \
         && mv /tmp/abl.part.tgz "$OUT"/abl.tgz; }
+      # a variant cut short in an earlier call on this warm machine is run again from scratch
+      for v in ${VARIANTS:-fpdrl sac}; do rm -rf "/tmp/abl/$v"; done
       (while sleep 30; do snap; done) & snapper=$!
       timeout "${ABL_TIMEOUT:-570}" python bench/ablations.py --env halfcheetah --total-steps "${STEPS:-1048576}" \
         --eval-every "${EVAL:-262144}" --timeout-s "${VTIMEOUT:-560}" \
