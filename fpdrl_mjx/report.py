@@ -12,8 +12,10 @@ eval or not), not against ``total_steps`` of config.json: an eval counts when it
 crash) is therefore scored on the end of what it trained, with a warning naming how far it got.
 
 Each RUN_DIR holds ``config.json`` (env, actor, critic, seed, total_steps) and
-``metrics.jsonl``. Runs are grouped by env (rows) and algorithm (columns): flow+quantile is
-"FP-DRL", gaussian+mean is "SAC", any other pair is written "ACTOR+CRITIC". A metrics.jsonl
+``metrics.jsonl``. Runs are grouped by env (rows) and algorithm (columns): the baselines by
+their ``algo`` (TD3, DSAC-T, SAC-Flow, DACER); the fpdrl/sac runs by their networks,
+flow+quantile is "FP-DRL", gaussian+mean is "SAC", any other pair (an ablation) is written
+"ACTOR+CRITIC". Columns come in the paper's Table 1 order. A metrics.jsonl
 whose records carry a "seed" key (several seeds trained in one process) counts as one run per
 seed. The std is the sample standard deviation (ddof=1); a cell of one seed shows the mean only.
 
@@ -39,7 +41,10 @@ from fpdrl_mjx.rundir import CONFIG_JSON, RunDirError, read_config
 
 LAST_FRACTION = 0.1  # the window: evals at env_steps >= (1 - LAST_FRACTION) * max env_steps
 ALGORITHMS = {("flow", "quantile"): "FP-DRL", ("gaussian", "mean"): "SAC"}
-ORDER = ("FP-DRL", "SAC")  # these columns first, then the others alphabetically
+# --algo baselines by name (fpdrl and sac are named by their networks: their ablations differ)
+BASELINES = {"td3": "TD3", "dsac-t": "DSAC-T", "sac-flow": "SAC-Flow", "dacer": "DACER"}
+# the paper's Table 1 columns first, then the others alphabetically
+ORDER = ("FP-DRL", "DSAC-T", "SAC", "TD3", "SAC-Flow", "DACER")
 
 # env -> algorithm -> the per-seed metric values, in the order the runs were given
 Results = dict[str, dict[str, list[float]]]
@@ -53,15 +58,18 @@ class NoEvalError(ValueError):
     """A run has no finite eval_return within its last 10% of env steps."""
 
 
-def algorithm_name(actor: str, critic: str) -> str:
-    """'FP-DRL' for flow+quantile, 'SAC' for gaussian+mean, else 'ACTOR+CRITIC'."""
+def algorithm_name(actor: str, critic: str, algo: str = "fpdrl") -> str:
+    """A baseline's name for --algo td3/dsac-t/sac-flow/dacer; else 'FP-DRL' for flow+quantile,
+    'SAC' for gaussian+mean, 'ACTOR+CRITIC' for another pair."""
+    if algo in BASELINES:
+        return BASELINES[algo]
     return ALGORITHMS.get((actor, critic), f"{actor}+{critic}")
 
 
 def variant_name(config: dict[str, Any]) -> str:
     """The algorithm name plus the ablated settings that differ from the defaults:
     'FP-DRL (N=16)', 'FP-DRL (K=7)', so that ablation runs are not pooled together."""
-    name = algorithm_name(config["actor"], config["critic"])
+    name = algorithm_name(config["actor"], config["critic"], config.get("algo", "fpdrl"))
     extra = ablated_settings(config)
     return f"{name} ({', '.join(extra)})" if extra else name
 
@@ -70,6 +78,8 @@ def ablated_settings(config: dict[str, Any]) -> list[str]:
     """['N=16', 'K=7', ...]: the ablated settings of a saved config that differ from the
     defaults (quantiles for a quantile critic, flow steps for a flow actor); used as labels."""
     out = []
+    if config.get("algo", "fpdrl") in BASELINES:  # their networks are their own
+        return out
     n, k = config.get("num_quantiles"), config.get("flow_steps")
     if config.get("critic") == "quantile" and n not in (None, Config.num_quantiles):
         out.append(f"N={n}")
@@ -197,7 +207,8 @@ def _columns(results: Results) -> list[str]:
 
 
 def markdown_table(results: Results, decimals: int = 1) -> str:
-    """Rows = env (sorted), columns = FP-DRL, SAC, then other algorithms (sorted).
+    """Rows = env (sorted), columns = Table 1's (FP-DRL, DSAC-T, SAC, TD3, SAC-Flow, DACER)
+    where present, then other algorithms (sorted).
 
     A cell is "mean ± std (n=K)" over the K seeds ("mean (n=1)" for one seed, "—" for none);
     the highest mean of each row is bold, as in the paper. Ends with a footnote line.

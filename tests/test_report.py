@@ -100,6 +100,18 @@ def test_algorithm_names() -> None:
     assert report.algorithm_name("gaussian", "mean") == "SAC"
     assert report.algorithm_name("flow", "mean") == "flow+mean"
     assert report.algorithm_name("gaussian", "quantile") == "gaussian+quantile"
+    # the baselines by their --algo, whatever their networks are called
+    assert report.algorithm_name("deterministic", "mean", "td3") == "TD3"
+    assert report.algorithm_name("sacflow", "mean", "sac-flow") == "SAC-Flow"
+    assert report.algorithm_name("gaussian", "mean", "sac") == "SAC"
+    assert report.variant_name({"actor": "gaussian", "critic": "dsac", "algo": "dsac-t",
+                                "num_quantiles": 16}) == "DSAC-T"  # fmt: skip
+
+
+def test_columns_in_table_1_order() -> None:
+    cells = {a: [1.0] for a in ("DACER", "SAC", "TD3", "flow+mean", "FP-DRL", "DSAC-T")}
+    head = report.markdown_table({"Ant-v4": cells}).splitlines()[0]
+    assert head == "| Task | FP-DRL | DSAC-T | SAC | TD3 | DACER | flow+mean |"
 
 
 def test_collect_groups_by_env_and_algorithm(runs: list[Path]) -> None:
