@@ -44,7 +44,7 @@ def parse(argv: list[str]):
     given. --restore RUN_DIR: the saved config, then the flags given, refusing those that would
     change the saved state's shapes or its task."""
     from fpdrl_mjx.config import ConfigError, flag
-    from fpdrl_mjx.presets import PAPER, PRESETS, preset_for
+    from fpdrl_mjx.presets import PAPER, PAPER_PROTOCOL, PRESETS, preset_for
     from fpdrl_mjx.validate import FIXED_ON_RESTORE
 
     known = _pre_parse(argv)
@@ -64,6 +64,8 @@ def parse(argv: list[str]):
         )
         + "; paper: the env's own scale (envs, batch, updates, steps) with the paper's values ("
         + ", ".join(f"{a}={b}" for a, b in PAPER.items())
+        + "); on gymnasium's v4 tasks at the paper's protocol ("
+        + ", ".join(f"{a}={b}" for a, b in PAPER_PROTOCOL.items())
         + ")"
     )
     args = tyro.cli(Args, default=Args(base, RunControl()), args=argv, description=desc)

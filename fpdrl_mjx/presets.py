@@ -116,14 +116,36 @@ PAPER: dict[str, Any] = dict(
 # The scale settings a preset may keep under `--preset paper`.
 SCALE = ("num_envs", "batch_size", "updates_per_step", "total_steps", "learning_starts",
          "log_every", "eval_every", "buffer_size", "episode_length")  # fmt: skip
+# The paper's protocol on gymnasium's v4 tasks (its Table 1: "one million" training steps, the
+# best eval of the last 10% of training, 10 episodes an eval): SAC's regime of one env and one
+# update of batch 256 per env step, a 1M replay buffer, 10,000 steps of uniform random actions
+# before the first update, and an eval every 10,000 steps: 11 in the last 10% (900k to 1M).
+# (`--num-envs N --updates-per-step N` keeps one update per env step with N x fewer sequential
+# env steps.)
+PAPER_PROTOCOL: dict[str, Any] = dict(
+    num_envs=1,
+    updates_per_step=1,
+    batch_size=256,
+    total_steps=1_000_000,
+    learning_starts=10_000,
+    buffer_size=1_000_000,
+    log_every=10_000,
+    eval_every=10_000,
+    eval_episodes=10,
+)
 
 
 def preset_for(env: str, preset: str | None) -> dict[str, Any]:
-    """The overrides for `preset` (or the env's own preset, or none); `paper`: the env's own
-    scale with the paper's algorithm values (PAPER)."""
+    """The overrides for `preset` (or the env's own preset, or none); `paper`: the paper's
+    algorithm values (PAPER) at the env's own scale, or, on gymnasium's v4 tasks, at the paper's
+    protocol (PAPER_PROTOCOL, with the task's own episode length)."""
     if preset == "paper":
         own = PRESETS.get(env, {})
-        return {**{k: v for k, v in own.items() if k in SCALE}, **PAPER}
+        if env.endswith("-v4"):
+            scale = {**PAPER_PROTOCOL, **{k: own[k] for k in ("episode_length",) if k in own}}
+        else:
+            scale = {k: v for k, v in own.items() if k in SCALE}
+        return {**scale, **PAPER}
     name = preset if preset is not None else env
     if preset is not None and preset not in PRESETS:
         from fpdrl_mjx.config import ConfigError

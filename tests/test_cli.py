@@ -277,6 +277,24 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert cli.parse(["--env", "humanoid", "--preset", "paper"])[0].reward_scale == 1.0
 
 
+def test_paper_preset_on_a_v4_task_is_the_papers_protocol():
+    # 1M env steps of one env, one update of batch 256 per env step, 11 evals of 10 episodes in
+    # the last 10% (the report's window); the paper's algorithm values; flags still win
+    cfg = cli.parse(["--env", "Hopper-v4", "--preset", "paper"])[0]
+    assert (cfg.num_envs, cfg.updates_per_step, cfg.batch_size) == (1, 1, 256)
+    assert (cfg.total_steps, cfg.buffer_size, cfg.learning_starts) == (10**6, 10**6, 10_000)
+    evals = range(cfg.eval_every, cfg.total_steps + 1, cfg.eval_every)
+    assert sum(s >= 0.9 * cfg.total_steps for s in evals) == 11 and cfg.eval_episodes == 10
+    assert cfg.total_steps % cfg.steps_per_chunk() == 0  # no short last chunk
+    assert (cfg.gamma, cfg.tau, cfg.trace) == (0.99, 0.005, "auto")
+    # a baseline keeps its own settings under the protocol (td3: its policy delay)
+    td3 = cli.parse(["--env", "Hopper-v4", "--preset", "paper", "--algo", "td3"])[0]
+    assert (td3.policy_delay, td3.num_envs, td3.batch_size) == (2, 1, 256)
+    wide = cli.parse(["--env", "Hopper-v4", "--preset", "paper", "--num-envs", "16",
+                      "--updates-per-step", "16"])[0]  # fmt: skip
+    assert (wide.num_envs, wide.updates_per_step, wide.total_steps) == (16, 16, 10**6)
+
+
 # ------------------------------------------------------------------------ compilation cache
 
 
