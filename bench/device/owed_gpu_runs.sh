@@ -53,6 +53,28 @@ case "${1:-1}" in
           --run-dir "$OUT"/v4_$e 2>&1 | grep -v -iE "warn|warp" | tail -4
         rm -rf "$OUT"/v4_$e/checkpoints
       done ;;
+  19) # issue 25, after block 17: the regime every learner here shares, on ant with the SAC
+      # mode (the cheap learner: ~300k env-steps/s): gamma x tau as 4 members of one program
+      # (--sweep), then the same with the critics' LayerNorm and a small initial alpha
+      # (FastTD3 / FastSAC's regime), MINUTES each (compile included); join with
+      # python -m fpdrl_mjx.report $OUT/regime_*
+      for ln in plain ln; do
+        extra=$([ "$ln" = ln ] && echo "--critic-layer-norm --init-alpha 0.01")
+        timeout $((60 * ${MINUTES:-4} + 40)) python run.py --env ant --num-envs 2048 \
+          --actor gaussian --critic mean --sweep gamma=0.97,0.99 --sweep tau=0.005,0.1 \
+          --max-minutes "${MINUTES:-4}" --total-steps 400000000 --eval-every 8388608 \
+          --checkpoint-every 0 --no-checkpoint-buffer --run-dir "$OUT"/regime_sac_$ln $extra \
+          2>&1 | grep -v -iE "warn|warp" | tail -4
+        rm -rf "$OUT"/regime_sac_$ln/checkpoints
+      done ;;
+  20) # issue 25: FP-DRL on ant in the regime block 19 picks (REGIME: its flags, by default
+      # FastSAC's: gamma 0.97, tau 0.1, critic LayerNorm, alpha from 0.01), MINUTES
+      timeout $((60 * ${MINUTES:-5} + 40)) python run.py --env ant --num-envs 2048 \
+        ${REGIME:---gamma 0.97 --tau 0.1 --critic-layer-norm --init-alpha 0.01} \
+        --max-minutes "${MINUTES:-5}" --total-steps 400000000 --eval-every 524288 \
+        --checkpoint-every 0 --no-checkpoint-buffer --run-dir "$OUT"/regime_fpdrl 2>&1 \
+        | grep -v -iE "warn|warp" | tail -4
+      rm -rf "$OUT"/regime_fpdrl/checkpoints ;;
   16) # issue 26: the paper's comparison, ALGOS (two a call: 4 minutes each, compile included)
       # on ENV (halfcheetah, then ant), 3 seeds vmapped in one program each, the algo's defaults
       # over the env's preset; join every call's run dirs with python -m fpdrl_mjx.report
