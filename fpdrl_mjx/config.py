@@ -159,7 +159,11 @@ class Config:
     """LayerNorm after each of the critics' hidden layers (before the ReLU), as the critics of
     FastTD3 and FastSAC have; off in the paper's."""
     actor_hidden: tuple[int, ...] = (256, 256)
-    """Hidden layer sizes of the Gaussian actor (and of the flow actor's state encoder: first)."""
+    """Hidden layer sizes of the Gaussian, deterministic and diffusion actors; the flow actors'
+    state encoders take the first --flow-encoder-layers of them."""
+    flow_encoder_layers: int = 1
+    """Hidden layers of the flow actor's state encoder (obs -> state token): the first this many
+    of --actor-hidden (2: the Gaussian actor's whole MLP)."""
     matmul_dtype: Literal["float32", "bfloat16"] = "float32"
     """Dtype of the networks' matmuls; parameters, optimiser state, norms, losses and the
     log-density stay float32 (bfloat16 is meant for GPU tensor cores; costs in BENCHMARKS.md)."""

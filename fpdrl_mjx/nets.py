@@ -29,7 +29,7 @@ def make_actor(cfg: Config, action_size: int) -> Actor:
             trace=cfg.trace,
             hutchinson_probes=cfg.hutchinson_probes,
             auto_exact_max_dim=cfg.auto_exact_max_dim,
-            obs_hidden=cfg.actor_hidden[:1],
+            obs_hidden=cfg.actor_hidden[: cfg.flow_encoder_layers],
             dtype=dtype,
         )
     if cfg.actor == "sacflow":
@@ -40,7 +40,7 @@ def make_actor(cfg: Config, action_size: int) -> Actor:
             d_model=cfg.d_model,
             num_layers=cfg.num_layers,
             num_heads=cfg.num_heads,
-            obs_hidden=cfg.actor_hidden[:1],
+            obs_hidden=cfg.actor_hidden[: cfg.flow_encoder_layers],
             dtype=dtype,
         )
     if cfg.actor == "diffusion":

@@ -22,7 +22,7 @@ FIXED_ON_RESTORE = (
     "env", "physics", "algo", "actor", "critic", "seed", "num_seeds", "sweep", "num_envs",
     "episode_length", "buffer_size", "flow_steps", "diffusion_steps", "sacflow_velocity",
     "d_model", "num_layers", "num_heads", "num_quantiles", "critic_hidden", "critic_layer_norm",
-    "actor_hidden",
+    "actor_hidden", "flow_encoder_layers",
     "normalize_obs", "max_grad_norm",
 )  # fmt: skip
 
@@ -132,6 +132,11 @@ def validate(
         all(h >= 1 for h in cfg.critic_hidden) and cfg.critic_hidden, "critic_hidden", "sizes >= 1"
     )
     need(all(h >= 1 for h in cfg.actor_hidden) and cfg.actor_hidden, "actor_hidden", "sizes >= 1")
+    need(
+        1 <= cfg.flow_encoder_layers <= len(cfg.actor_hidden),
+        "flow_encoder_layers",
+        f"an integer in [1, {len(cfg.actor_hidden)}] (the --actor-hidden layers)",
+    )
     need(cfg.log_every > 0, "log_every", "an integer > 0")
     need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")
     need(cfg.eval_episodes >= 0, "eval_episodes", "an integer >= 0")

@@ -46,6 +46,10 @@ FLAG_ERRORS = {
         "--learning-starts",
     ),
     "flow-steps-0": (["--flow-steps", "0"], "--flow-steps"),
+    "flow-encoder-deeper-than-actor-hidden": (
+        ["--flow-encoder-layers", "3"],
+        "--flow-encoder-layers",
+    ),
     "num-quantiles-0": (["--num-quantiles", "0"], "--num-quantiles"),
     "heads-not-dividing-d-model": (["--d-model", "16", "--num-heads", "3"], "--num-heads"),
     "restore-missing": (["--restore", "missing"], "--restore"),

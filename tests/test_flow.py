@@ -466,3 +466,18 @@ def test_euler_folds_counts_the_steps_that_are_not_one_to_one():
     np.testing.assert_allclose(
         euler_folds(cubic, jnp.array([[2.0], [0.1]]), flow_steps=4), [0.25, 0.0]
     )
+
+
+def test_flow_state_encoder_takes_the_first_flow_encoder_layers_of_actor_hidden():
+    import dataclasses
+
+    from fpdrl_mjx.config import Config
+    from fpdrl_mjx.nets import make_actor
+
+    for layers, want in ((1, [(5, 16)]), (2, [(5, 16), (16, 8)])):
+        cfg = dataclasses.replace(Config(), actor_hidden=(16, 8), flow_encoder_layers=layers,
+                                  d_model=8, num_heads=2, num_layers=1)  # fmt: skip
+        p = make_actor(cfg, 2).init(jax.random.PRNGKey(0), jnp.zeros((1, 5)))["params"]
+        enc = [p[f"obs_layers_{i}"]["kernel"].shape for i in range(len(want))]
+        assert enc == want and f"obs_layers_{len(want)}" not in p
+        assert p["obs_out"]["kernel"].shape == (want[-1][1], 8)

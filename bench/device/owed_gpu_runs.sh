@@ -32,18 +32,22 @@ case "${1:-1}" in
         --variants sac sac_x4 sac_x8 fpdrl fpdrl_x4 fpdrl_x8 --out "$OUT"/sweep_"${ENVS:-512}".json \
         2>&1 | grep -v -iE "warn|warp" | tail -10 ;;
   17) # issues 25 and 24 in one call, where device time is short: block 13 at MINUTES (2.5)
-      # each (VARIANTS: the two, or one of them), then the flow update's ms per piece (reference
-      # vs batched, hutchinson2) and kernels
+      # each (VARIANTS: the two, or one of them; fpdrl_enc2: FP-DRL with the Gaussian actor's
+      # whole MLP as the flow's state encoder, the known-critic probe's candidate), then the flow
+      # update's ms per piece (reference vs batched, hutchinson2) and kernels (FLOW_COST=0: not)
       MINUTES=${MINUTES:-2.5}
       for v in ${VARIANTS:-sac fpdrl}; do
-        flags=$([ "$v" = sac ] && echo "--actor gaussian --critic mean --eval-every 8388608" \
-          || echo "--eval-every 524288")
+        case $v in
+          sac) flags="--actor gaussian --critic mean --eval-every 8388608" ;;
+          fpdrl_enc2) flags="--eval-every 524288 --flow-encoder-layers 2" ;;
+          *) flags="--eval-every 524288" ;;
+        esac
         timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
           --num-envs 2048 --max-minutes "$MINUTES" --total-steps 400000000 --checkpoint-every 0 \
           --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
         rm -rf "$OUT"/diag_$v/checkpoints
       done
-      timeout 150 python -m bench.flow_cost --time --kernels --no-account --batch 8192 \
+      [ "${FLOW_COST:-1}" = 0 ] || timeout 150 python -m bench.flow_cost --time --kernels --no-account --batch 8192 \
         --traces hutchinson2 --out "$OUT"/flow_cost.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
   18) # issue 27: FP-DRL on gymnasium's HalfCheetah-v4 and Hopper-v4 (envs/gym_v4.py), MINUTES
       # each, their presets (Brax's locomotion scale)

@@ -19,7 +19,13 @@ starting at `--init-alpha`; the table then shows alpha's path and where the entr
 Variants: `gaussian` (the SAC actor), `flow` (our velocity Transformer, `--trace` as given),
 `flow-logdet`, and `flow-before[-logdet]` (the earlier velocity network: a LayerNorm
 in front of the head, the state reaching the action token only through attention), which is
-what BENCHMARKS.md compares against.
+what BENCHMARKS.md compares against. A variant may carry settings after a colon,
+`flow:lr=1e-3,out_init_scale=1,obs_hidden=256x256,flow_steps=2,d_model=128,num_layers=1`
+(`gaussian:lr=...,hidden=256x256x256`), to ask what holds the flow's fitting back: its
+learning rate, its initialisation, its state encoder, its steps. `--obs-dim` and
+`--teacher mlp` (mu(s) a random 2-layer tanh MLP of the state, a map closer to a locomotion
+policy's than the default's one-layer tanh(s W)) make the state side harder; `fit` is E[-Q]
+on held-out states at each mark (how close the policy's actions are to mu(s)).
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from fpdrl_mjx.networks import Actor, make_flow_actor, make_gaussian_actor
 from fpdrl_mjx.networks import flow_reference as R
 from fpdrl_mjx.networks.velocity import sinusoidal_time_features
 
-OBS_DIM, ALPHA, Q_SCALE = 4, 0.05, 20.0
+ALPHA, Q_SCALE = 0.05, 20.0
 VARIANTS = ["gaussian", "flow", "flow-logdet", "flow-before", "flow-before-logdet"]
 
 
@@ -54,27 +60,61 @@ class VelocityBefore(R.FlowVelocityNet):
         return self.head(self.final_ln(x[0])).astype(a.dtype)
 
 
-def make_actor(name: str, d: int, trace: str, net: dict) -> Actor:
+def parse_variant(spec: str) -> tuple[str, dict]:
+    """'flow:lr=1e-3,obs_hidden=256x256' -> ('flow', {'lr': 1e-3, 'obs_hidden': (256, 256)})."""
+    name, _, rest = spec.partition(":")
+    if name not in VARIANTS:
+        raise SystemExit(f"unknown variant {name!r}; valid: {', '.join(VARIANTS)}")
+    kw = {}
+    for item in filter(None, rest.split(",")):
+        k, _, v = item.partition("=")
+        if k in ("obs_hidden", "hidden"):
+            kw[k] = tuple(int(x) for x in v.split("x"))
+        elif k in ("flow_steps", "d_model", "num_layers", "num_heads"):
+            kw[k] = int(v)
+        elif k in ("lr", "out_init_scale"):
+            kw[k] = float(v)
+        else:
+            raise SystemExit(f"unknown setting {k!r} in variant {spec!r}")
+    return name, kw
+
+
+def make_actor(name: str, d: int, trace: str, net: dict, kw: dict) -> Actor:
+    kw = {k: v for k, v in kw.items() if k != "lr"}
     if name == "gaussian":
-        return make_gaussian_actor(d)
+        return make_gaussian_actor(d, **kw)
     mode = "logdet" if name.endswith("-logdet") else trace
     if name.startswith("flow-before"):  # the reference sampler and density around the old net
         return R.flow_actor(VelocityBefore(action_dim=d, **net), flow_steps=4, trace=mode)
-    return make_flow_actor(d, trace=mode, **net)
+    return make_flow_actor(d, trace=mode, **{**net, **kw})
 
 
-def probe(name: str, d: int, a: argparse.Namespace) -> dict:
+def teacher(kind: str, obs_dim: int, d: int):
+    """mu(s) in (-0.8, 0.8)^d: tanh(s W) (`tanh`), or a random 2-layer tanh MLP (`mlp`)."""
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(7), 3)
+    if kind == "tanh":
+        w = 0.8 * jax.random.normal(k1, (obs_dim, d))
+        return lambda s: 0.8 * jnp.tanh(s @ w)
+    w1 = jax.random.normal(k1, (obs_dim, 256)) * 1.5 / jnp.sqrt(obs_dim)
+    w2 = jax.random.normal(k2, (256, 256)) * 1.5 / 16.0
+    w3 = jax.random.normal(k3, (256, d)) * 1.5 / 16.0
+    return lambda s: 0.8 * jnp.tanh(jnp.tanh(jnp.tanh(s @ w1) @ w2) @ w3)
+
+
+def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
+    name, kw = parse_variant(spec)
     net = dict(d_model=a.d_model, num_layers=a.num_layers, num_heads=4)
-    actor = make_actor(name, d, a.trace, net)
-    w = 0.8 * jax.random.normal(jax.random.PRNGKey(7), (OBS_DIM, d))
-    q = lambda s, act: -Q_SCALE * jnp.sum(jnp.square(act - 0.8 * jnp.tanh(s @ w)), -1)
-    params = actor.init(jax.random.PRNGKey(a.seed), jnp.zeros((1, OBS_DIM)))
-    opt, alpha_opt = optax.adam(a.lr), optax.adam(a.alpha_lr)
+    actor = make_actor(name, d, a.trace, net, kw)
+    obs_dim = a.obs_dim
+    mu = teacher(a.teacher, obs_dim, d)
+    q = lambda s, act: -Q_SCALE * jnp.sum(jnp.square(act - mu(s)), -1)
+    params = actor.init(jax.random.PRNGKey(a.seed), jnp.zeros((1, obs_dim)))
+    opt, alpha_opt = optax.adam(kw.get("lr", a.lr)), optax.adam(a.alpha_lr)
     auto = a.auto_alpha != "off"
 
     def loss(p, log_alpha, key):
         k_s, k_a = jax.random.split(key)
-        s = jax.random.normal(k_s, (a.batch_size, OBS_DIM))
+        s = jax.random.normal(k_s, (a.batch_size, obs_dim))
         act, logp = actor.sample(p, s, k_a)
         alpha = jnp.exp(log_alpha) if auto else ALPHA
         if a.auto_alpha == "true":  # the temperature sees the sampler's exact density
@@ -96,7 +136,9 @@ def probe(name: str, d: int, a: argparse.Namespace) -> dict:
 
     log_alpha = jnp.log(jnp.float32(ALPHA if not auto else a.init_alpha))
     opt_state, alpha_state = opt.init(params), alpha_opt.init(log_alpha)
-    key, curve, alphas = jax.random.PRNGKey(a.seed + 1), {}, {}
+    key, curve, alphas, fit = jax.random.PRNGKey(a.seed + 1), {}, {}, {}
+    s_held = jax.random.normal(jax.random.PRNGKey(5), (4096, obs_dim))  # states not trained on
+    sample = jax.jit(actor.sample)
     t0 = time.perf_counter()
     for i in range(1, a.steps + 1):
         key, k = jax.random.split(key)
@@ -105,14 +147,15 @@ def probe(name: str, d: int, a: argparse.Namespace) -> dict:
         )
         if i in a.marks or i == a.steps:
             curve[i], alphas[i] = float(value), float(alpha)
+            fit[i] = -float(jnp.mean(q(s_held, sample(params, s_held, jax.random.PRNGKey(6))[0])))
     wall = time.perf_counter() - t0
-    s = jax.random.normal(jax.random.PRNGKey(5), (4096, OBS_DIM))  # states not trained on
-    act, logp = jax.jit(actor.sample)(params, s, jax.random.PRNGKey(6))
+    s = s_held
+    act, logp = sample(params, s, jax.random.PRNGKey(6))
     # The same key, so the same actions, with the sampler's exact density.
     logp_true = jax.jit(actor.sample_exact)(params, s, jax.random.PRNGKey(6))[1]
     h_used, h_true = -float(jnp.mean(logp)), -float(jnp.mean(logp_true))
     neg_q = -float(jnp.mean(q(s, act)))
-    return {"variant": name, "d": d, "loss": curve, "alpha": alphas, "neg_q": neg_q,
+    return {"variant": spec, "d": d, "loss": curve, "alpha": alphas, "fit": fit, "neg_q": neg_q,
             "wall_s": wall, "entropy_used": h_used, "entropy_true": h_true,
             "loss_true": neg_q - ALPHA * h_true}  # fmt: skip
 
@@ -129,6 +172,8 @@ def main() -> int:
     p.add_argument("--d-model", type=int, default=32, help="the smoke preset's velocity net")
     p.add_argument("--num-layers", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--obs-dim", type=int, default=4)
+    p.add_argument("--teacher", choices=["tanh", "mlp"], default="tanh")
     p.add_argument(
         "--auto-alpha", choices=["off", "estimate", "true"], default="off",
         help="tune the temperature towards entropy -d (SAC's rule) on the log pi the loss uses "
@@ -143,8 +188,9 @@ def main() -> int:
         for v in a.variants:
             rows.append(probe(v, d, a))
             r = rows[-1]
-            print(f"d={d} {v}: loss {r['loss']}  H used {r['entropy_used']:.2f} "
+            print(f"d={d} {v}: loss {r['loss']}  fit {r['fit']}  H used {r['entropy_used']:.2f} "
                   f"true {r['entropy_true']:.2f}  ({r['wall_s']:.0f} s)", flush=True)  # fmt: skip
+            a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows}))
     a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows}, indent=1))
     marks = sorted(rows[0]["loss"], key=int)
     if a.auto_alpha != "off":  # the temperature's path and where the entropy ended
@@ -158,12 +204,13 @@ def main() -> int:
             print(f"| {r['d']} | {r['variant']} | {al} | {r['neg_q']:.3f} | {h} |")
         return 0
     print(f"\nloss E[alpha log pi - Q] at step {' / '.join(map(str, marks))} (alpha {ALPHA})")
-    print("| d | actor | training loss | final E[-Q] | entropy used / true | true final loss |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| d | actor | training loss | E[-Q] held out (fit) | entropy used / true | true final "
+          "loss |\n| --- | --- | --- | --- | --- | --- |")  # fmt: skip
     for r in rows:
         loss = " / ".join(f"{r['loss'][m]:.3f}" for m in marks)
+        fit = " / ".join(f"{r['fit'][m]:.3f}" for m in marks)
         h = f"{r['entropy_used']:.2f} / {r['entropy_true']:.2f}"
-        print(f"| {r['d']} | {r['variant']} | {loss} | {r['neg_q']:.3f} | {h} |", end="")
+        print(f"| {r['d']} | {r['variant']} | {loss} | {fit} | {h} |", end="")
         print(f" {r['loss_true']:.3f} |")
     return 0
 

@@ -226,6 +226,7 @@ def make_flow_actor(
     obs_hidden: Sequence[int] = (256,),
     dtype: Any = jnp.float32,
     attention: str = "auto",
+    out_init_scale: float = 1e-4,
 ) -> Actor:
     """Flow-matching actor: tanh(Euler-integrated Transformer flow from N(0, I_d)), with log_prob.
 
@@ -237,6 +238,8 @@ def make_flow_actor(
     runs, the same function either way (`FlowVelocityNet.attention`); "auto": "einsum" on a
     CPU (XLA:CPU's quicker form, and jaxlib 0.10.2's XLA:CPU crashes with SIGSEGV running the
     vmapped gradient of the "reduce" form on some AMD EPYC hosts), "reduce" on a GPU.
+    out_init_scale: the variance scale of the velocity heads' initial weights
+    (`FlowVelocityNet.out_init_scale`).
     """
     trace = check_flow_args(
         action_dim, flow_steps, trace, hutchinson_probes, auto_exact_max_dim, d_model, num_heads
@@ -253,6 +256,7 @@ def make_flow_actor(
         obs_hidden=tuple(obs_hidden),
         dtype=dtype,
         attention=attention,
+        out_init_scale=out_init_scale,
     )
     return flow_actor(net, flow_steps=flow_steps, trace=trace, hutchinson_probes=hutchinson_probes)
 
