@@ -2,9 +2,15 @@
 the XML files gymnasium's package ships, with gymnasium's v4 definitions of the observation,
 reward, termination, reset noise and frame skip (gymnasium/envs/mujoco/*_v4.py).
 
-Actions come in [-1, 1] and are mapped linearly onto the XML's ctrlrange (gymnasium's action
-space is that range). Episodes are 1000 steps (the trainer's time limit, as gymnasium's
-TimeLimit). Checked against gymnasium's CPU envs in tests/test_gym_v4.py.
+The XML is compiled as MuJoCo compiles it for gymnasium: Brax's `mjcf.load` would fuse
+jointless bodies into their parents (Ant's legs' roots, Reacher's fingertip), changing the
+per-body arrays (cinert, cvel, cfrc_ext) and the bodies the rewards read; and the initial qpos
+is MuJoCo's qpos0 (gymnasium's init_qpos), not the XML's custom init_qpos that Brax would use
+(Ant's). Actions come in [-1, 1] and are mapped linearly onto the XML's ctrlrange (gymnasium's
+action space is that range). Episodes are 1000 steps (the trainer's time limit, as gymnasium's
+TimeLimit), Reacher's 50 (its preset). Ant-v4 and Humanoid-v4, whose observations hold contact
+forces, are in envs/gym_v4_contact.py. Checked against gymnasium's CPU envs in
+tests/test_gym_v4.py.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import mujoco
 from brax.envs.base import PipelineEnv, State
 from brax.io import mjcf
 
@@ -34,10 +41,19 @@ class _V4(PipelineEnv):
     frame_skip: int
 
     def __init__(self, backend: str = "mjx", **kwargs: Any) -> None:
-        sys = mjcf.load(asset(self.xml))
+        mj = mujoco.MjModel.from_xml_path(asset(self.xml))  # unfused, as gymnasium's
+        self.adapt(mj)
+        sys = mjcf.load_model(mj)
         super().__init__(sys=sys, backend=backend, n_frames=self.frame_skip, **kwargs)
-        lo, hi = sys.mj_model.actuator_ctrlrange.T
+        lo, hi = mj.actuator_ctrlrange.T
         self._ctrl_lo, self._ctrl_hi = jnp.asarray(lo), jnp.asarray(hi)
+        self.q0 = jnp.asarray(mj.qpos0)  # gymnasium's init_qpos
+
+    def adapt(self, mj: mujoco.MjModel) -> None:
+        """Change what MJX cannot run (in place); nothing by default."""
+
+    def body(self, name: str) -> int:
+        return mujoco.mj_name2id(self.sys.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
 
     def ctrl(self, action: jax.Array) -> jax.Array:
         """[-1, 1] -> the actuators' ctrlrange."""
@@ -46,10 +62,18 @@ class _V4(PipelineEnv):
         )
 
     def reset(self, rng: jax.Array) -> State:
-        q, qd = self.reset_state(rng)
-        ps = self.pipeline_init(q, qd)
+        ps = self.init(*self.reset_state(rng))
         zero = jnp.zeros((), jnp.float32)
-        return State(ps, self.obs(ps), zero, zero, {})
+        return State(ps, self.reset_obs(ps), zero, zero, {})
+
+    def init(self, q: jax.Array, qd: jax.Array) -> Any:
+        """pipeline_init, qpos kept as given: MJX's forward normalizes free joints' quaternions
+        in qpos, MuJoCo's leaves qpos alone, so gymnasium's reset obs shows them as drawn (the
+        next step normalizes them in both, with the same result)."""
+        return self.pipeline_init(q, qd).replace(qpos=q, q=q)
+
+    def reset_obs(self, ps: Any) -> jax.Array:
+        return self.obs(ps)
 
     def step(self, state: State, action: jax.Array) -> State:
         ps0 = state.pipeline_state
@@ -68,7 +92,7 @@ class InvertedPendulumV4(_V4):
     def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         k1, k2 = jax.random.split(rng)
         nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.sys.init_q + jax.random.uniform(k1, (nq,), minval=-0.01, maxval=0.01)
+        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-0.01, maxval=0.01)
         return q, jax.random.uniform(k2, (nv,), minval=-0.01, maxval=0.01)
 
     def obs(self, ps: Any) -> jax.Array:
@@ -88,7 +112,7 @@ class HalfCheetahV4(_V4):
     def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         k1, k2 = jax.random.split(rng)
         nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.sys.init_q + jax.random.uniform(k1, (nq,), minval=-0.1, maxval=0.1)
+        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-0.1, maxval=0.1)
         return q, 0.1 * jax.random.normal(k2, (nv,))
 
     def obs(self, ps: Any) -> jax.Array:
@@ -114,7 +138,7 @@ class _Walker(_V4):
     def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
         k1, k2 = jax.random.split(rng)
         nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.sys.init_q + jax.random.uniform(k1, (nq,), minval=-5e-3, maxval=5e-3)
+        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-5e-3, maxval=5e-3)
         return q, jax.random.uniform(k2, (nv,), minval=-5e-3, maxval=5e-3)
 
     def obs(self, ps: Any) -> jax.Array:
@@ -145,12 +169,52 @@ class Walker2dV4(_Walker):
     xml, z_range, angle_range = "walker2d.xml", (0.8, 2.0), (-1.0, 1.0)
 
 
+class ReacherV4(_V4):
+    """obs [cos, sin of the two arm angles, the target's xy (qpos[2:]), the arm's qvel,
+    fingertip - target body com] (11); reward -|fingertip - target| (read BEFORE the step, as
+    v4 does) - |a|^2; never terminates; frame skip 2; gymnasium's TimeLimit is 50 steps (the
+    Reacher-v4 preset's episode_length). Reset: qpos + U(-0.1, 0.1), qvel + U(-5e-3, 5e-3),
+    then the target's qpos := goal, its qvel := 0.
+
+    gymnasium draws the goal by rejection: U(-0.2, 0.2)^2 until |goal| < 0.2, i.e. uniform on
+    the open disc of radius 0.2. Here it is drawn from that law directly: radius 0.2 sqrt(u)
+    (so P(r <= x) = (x / 0.2)^2, the area fraction of the disc of radius x), angle 2 pi v, u
+    and v uniform in [0, 1); r < 0.2 always, as u < 1."""
+
+    xml, frame_skip = "reacher.xml", 2
+
+    def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        k1, k2, k3, k4 = jax.random.split(rng, 4)
+        nq, nv = self.sys.q_size(), self.sys.qd_size()
+        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-0.1, maxval=0.1)
+        r = 0.2 * jnp.sqrt(jax.random.uniform(k3))
+        angle = 2 * jnp.pi * jax.random.uniform(k4)
+        q = q.at[-2:].set(r * jnp.stack([jnp.cos(angle), jnp.sin(angle)]))
+        qd = jax.random.uniform(k2, (nv,), minval=-5e-3, maxval=5e-3)
+        return q, qd.at[-2:].set(0.0)
+
+    def tip_to_target(self, ps: Any) -> jax.Array:
+        return ps.xipos[self.body("fingertip")] - ps.xipos[self.body("target")]
+
+    def obs(self, ps: Any) -> jax.Array:
+        theta = ps.q[:2]
+        return jnp.concatenate(
+            [jnp.cos(theta), jnp.sin(theta), ps.q[2:], ps.qd[:2], self.tip_to_target(ps)]
+        )
+
+    def reward_done(self, ps0: Any, ps: Any, obs: jax.Array, action: jax.Array):
+        dist = jnp.linalg.norm(self.tip_to_target(ps0))
+        reward = -dist - jnp.sum(jnp.square(self.ctrl(action)))
+        return reward.astype(jnp.float32), jnp.zeros((), jnp.float32)
+
+
 TASKS_V4 = {
     "InvertedPendulum-v4": InvertedPendulumV4,
     "HalfCheetah-v4": HalfCheetahV4,
     "Hopper-v4": HopperV4,
     "Walker2d-v4": Walker2dV4,
-}
+    "Reacher-v4": ReacherV4,
+}  # gym_v4_contact adds Ant-v4 and Humanoid-v4 on import (below)
 
 
 def register() -> None:
@@ -159,3 +223,6 @@ def register() -> None:
 
     for name, cls in TASKS_V4.items():
         brax_envs.register_environment(name, cls)
+
+
+from envs import gym_v4_contact  # noqa: E402,F401  (fills in TASKS_V4; imports _V4 from here)

@@ -60,8 +60,11 @@ def parse(argv: list[str]):
     desc = (
         "Train FP-DRL on MJX tasks. Presets (--preset NAME; each env uses its own by default): "
         + "; ".join(
-            f"{k}: " + ", ".join(f"{a}={b}" for a, b in v.items()) for k, v in PRESETS.items()
+            f"{k}: " + ", ".join(f"{a}={b}" for a, b in v.items())
+            for k, v in PRESETS.items()
+            if not k.startswith("dmc/")
         )
+        + "; dmc/*: the locomotion scale (2048 envs, batch 8192, 8 updates a step)"
         + "; paper: the env's own scale (envs, batch, updates, steps) with the paper's values ("
         + ", ".join(f"{a}={b}" for a, b in PAPER.items())
         + "); on gymnasium's v4 tasks at the paper's protocol ("

@@ -34,8 +34,9 @@ class Config:
     # --- what to train ---
     env: str = "ant"
     """Task name: ant, halfcheetah, hopper, humanoid, inverted_pendulum, reacher, walker2d
-    (Brax's), InvertedPendulum-v4, HalfCheetah-v4, Hopper-v4, Walker2d-v4 (gymnasium's v4
-    definitions), and the toy tasks point, multimodal."""
+    (Brax's); Ant-v4, HalfCheetah-v4, Hopper-v4, Humanoid-v4, InvertedPendulum-v4, Reacher-v4,
+    Walker2d-v4 (gymnasium's v4 definitions); dmc/CheetahRun, dmc/WalkerRun, ... (MuJoCo
+    Playground's DM Control suite, 25 tasks); the toy tasks point, multimodal."""
     preset: str | None = None
     """Settings preset (defaults to the env's own preset); any flag given overrides it."""
     algo: Literal["fpdrl", "sac", "td3", "dsac-t", "sac-flow", "dacer"] = "fpdrl"

@@ -92,6 +92,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 # gymnasium's v4 tasks (envs/gym_v4.py) at the scale of their Brax counterparts.
 PRESETS["InvertedPendulum-v4"] = PRESETS["inverted_pendulum"]
+PRESETS["Ant-v4"] = LOCOMOTION
+PRESETS["Humanoid-v4"] = PRESETS["humanoid"]
+PRESETS["Reacher-v4"] = {**PRESETS["reacher"], "episode_length": 50}  # gymnasium's TimeLimit
 
 
 # The paper's algorithm with standard SAC's values (its Table 1 setting), whatever the env's
@@ -151,6 +154,24 @@ def preset_for(env: str, preset: str | None) -> dict[str, Any]:
         from fpdrl_mjx.config import ConfigError
 
         raise ConfigError(
-            f"--preset: got {preset!r}, expected one of " + ", ".join([*PRESETS, "paper"])
+            f"--preset: got {preset!r}, expected one of "
+            + ", ".join([*(p for p in PRESETS if not p.startswith("dmc/")), "dmc/...", "paper"])
         )
-    return dict(PRESETS.get(name, {}))
+    chosen = dict(PRESETS.get(name, {}))
+    # The episode length is the task's (Reacher-v4: gymnasium's 50), whatever preset runs it.
+    own = PRESETS.get(env, {})
+    if "episode_length" in own and "episode_length" not in chosen:
+        chosen["episode_length"] = own["episode_length"]
+    return chosen
+
+
+# MuJoCo Playground's DM Control suite (`dmc/<name>`, envs/playground.py): 1000-step episodes
+# with rewards in [0, 1] a step, at the locomotion scale. envs' task table loads no JAX.
+def _dmc_presets() -> None:
+    from envs import DMC_NAMES
+
+    for name in DMC_NAMES:
+        PRESETS[f"dmc/{name}"] = LOCOMOTION
+
+
+_dmc_presets()

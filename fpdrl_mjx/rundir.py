@@ -27,9 +27,11 @@ class RunDirError(ValueError):
 
 
 def default_run_dir(cfg: Any) -> Path:
-    """runs/<env>-<actor>-<critic>-<seed>-<timestamp>."""
+    """runs/<env>-<actor>-<critic>-<seed>-<timestamp> (a '/' of the env's name, as in
+    dmc/CheetahRun, written '-': one folder a run)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{cfg.env}-{cfg.actor}-{cfg.critic}-{cfg.seed}-{stamp}"
+    env = cfg.env.replace("/", "-")
+    return Path("runs") / f"{env}-{cfg.actor}-{cfg.critic}-{cfg.seed}-{stamp}"
 
 
 def write_config(run_dir: Path, config: dict[str, Any], version: str) -> None:

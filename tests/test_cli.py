@@ -118,7 +118,9 @@ def test_help_lists_presets_and_documents_the_flags(capsys):
     out = capsys.readouterr().out
     assert "--preset" in out
     for name in PRESETS:
-        assert f"{name}: num_envs=" in out, name
+        if not name.startswith("dmc/"):  # the 25 DM Control tasks: one line for all
+            assert f"{name}: num_envs=" in out, name
+    assert "dmc/*: the locomotion scale" in out
     assert "--flow-steps" in out and "Euler steps K of the flow policy" in out
     assert "--restore" in out and "--eval-only" in out
 
@@ -281,6 +283,15 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert cli.parse(["--env", "humanoid", "--preset", "paper"])[0].reward_scale == 1.0
 
 
+def test_a_task_keeps_its_episode_length_under_another_preset():
+    # Reacher-v4's 50 steps are gymnasium's TimeLimit: part of the task, not of a preset
+    for preset in (None, "smoke", "paper"):
+        argv = ["--env", "Reacher-v4"] + (["--preset", preset] if preset else [])
+        assert cli.parse(argv)[0].episode_length == 50, preset
+    assert cli.parse(["--env", "Reacher-v4", "--episode-length", "80"])[0].episode_length == 80
+    assert cli.parse(["--env", "inverted_pendulum", "--preset", "smoke"])[0].episode_length == 1000
+
+
 def test_paper_preset_on_a_v4_task_is_the_papers_protocol():
     # 1M env steps of one env, one update of batch 256 per env step, 11 evals of 10 episodes in
     # the last 10% (the report's window); the paper's algorithm values; flags still win
@@ -328,3 +339,13 @@ def test_compile_cache_default_never_stops_a_run_a_named_one_must_work(
     line = error_line(capsys)
     assert line.startswith("error: --compile-cache: cannot use file/xla"), line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # no run dir was made
+
+
+def test_default_run_dir_is_one_folder_for_a_dmc_task() -> None:
+    import dataclasses
+
+    from fpdrl_mjx.rundir import default_run_dir
+
+    cfg = dataclasses.replace(Config(), env="dmc/CheetahRun")
+    path = default_run_dir(cfg)
+    assert path.parent.name == "runs" and path.name.startswith("dmc-CheetahRun-flow-quantile-0-")

@@ -85,9 +85,12 @@ def is_reset_obs(obs) -> bool:
 
 
 def test_names_lists_all_tasks():
-    v4 = {"InvertedPendulum-v4", "HalfCheetah-v4", "Hopper-v4", "Walker2d-v4"}  # gymnasium's
-    assert set(envs.names()) == set(BRAX_TASKS) | {"multimodal", "point"} | v4
-    assert len(envs.names()) == 13
+    v4 = {"InvertedPendulum-v4", "HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Reacher-v4"}
+    v4 |= {"Ant-v4", "Humanoid-v4"}  # gymnasium's
+    dmc = {n for n in envs.names() if envs.family(n) == "playground"}  # envs/playground.py
+    assert dmc == {f"dmc/{n}" for n in envs.DMC_NAMES} and len(dmc) == 25
+    assert set(envs.names()) == set(BRAX_TASKS) | {"multimodal", "point"} | v4 | dmc
+    assert len(envs.names()) == len(set(BRAX_TASKS) | {"multimodal", "point"} | v4 | dmc)
 
 
 def test_unknown_name_raises_with_valid_list():

@@ -114,5 +114,10 @@ def test_physics_choice():
     assert envs.resolve_physics("ant", "warp", "cpu") == "warp"
     with pytest.raises(ValueError, match="pure JAX"):
         envs.resolve_physics("point", "warp", "cpu")
+    # the v4 tasks with contact forces in their obs run on MJX's JAX code, even on a GPU
+    for name in ("Ant-v4", "Humanoid-v4"):
+        assert envs.resolve_physics(name, "auto", "gpu") == "jax"
+        with pytest.raises(ValueError, match="needs physics 'jax'"):
+            envs.resolve_physics(name, "warp", "gpu")
     with pytest.raises(ValueError, match="needs worlds"):
         envs.make("inverted_pendulum", physics="warp")

@@ -49,13 +49,15 @@ case "${1:-1}" in
       done
       [ "${FLOW_COST:-1}" = 0 ] || timeout 150 python -m bench.flow_cost --time --kernels --no-account --batch 8192 \
         --traces hutchinson2 --out "$OUT"/flow_cost.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
-  18) # issue 27: FP-DRL on gymnasium's HalfCheetah-v4 and Hopper-v4 (envs/gym_v4.py), MINUTES
-      # each, their presets (Brax's locomotion scale)
-      for e in ${ENVS_V4:-HalfCheetah-v4 Hopper-v4}; do
+  18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
+      # Playground's dmc/CheetahRun (ENVS_V4: any tasks), MINUTES each, their presets (the
+      # locomotion scale); the run dirs are $OUT/task_<name, / as ->
+      for e in ${ENVS_V4:-Ant-v4 dmc/CheetahRun}; do
+        d="$OUT"/task_${e//\//-}
         timeout $((60 * ${MINUTES:-4} + 30)) python run.py --env "$e" --max-minutes "${MINUTES:-4}" \
           --total-steps 400000000 --eval-every 1048576 --checkpoint-every 0 --no-checkpoint-buffer \
-          --run-dir "$OUT"/v4_$e 2>&1 | grep -v -iE "warn|warp" | tail -4
-        rm -rf "$OUT"/v4_$e/checkpoints
+          --run-dir "$d" 2>&1 | grep -v -iE "warn|warp" | tail -4
+        rm -rf "$d"/checkpoints
       done ;;
   19) # issue 25, after block 17: the regime every learner here shares, on ant with the SAC
       # mode (the cheap learner: ~300k env-steps/s): gamma x tau as 4 members of one program
