@@ -27,7 +27,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs.base import EnvState, all_finite, finish_step, reset_batch, strong
 
@@ -46,21 +45,12 @@ class WarpScratch:
     each call, rebuilt inside the next one, as Playground's `make_data` builds them."""
 
     def __init__(self, mj_model: Any, naconmax: int, njmax: int) -> None:
-        from mujoco.mjx.warp import types as warp_types
         from mujoco_playground._src import mjx_env
 
+        from envs.warp_pipeline import shared_fields
+
         template = mjx_env.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=njmax)
-        # (shape, fill, dtype) where the array is one value throughout (contact buffer: zeros,
-        # -1 addresses), else the array: a buffer of naconmax contacts is then no baked constant.
-        self.fields: dict[str, Any] = {}
-        for name, batched in warp_types._BATCH_DIM["Data"].items():
-            value = getattr(template._impl, name, None)
-            if batched or not isinstance(value, jax.Array):
-                continue
-            host = np.asarray(value)
-            uniform = host.size == 0 or bool((host == host.flat[0]).all())
-            fill = host.flat[0] if host.size else 0
-            self.fields[name] = (host.shape, fill, host.dtype) if uniform else value
+        self.fields = shared_fields(template)
 
     def fill(self, state: Any) -> Any:
         made = {k: jnp.full(*v) if isinstance(v, tuple) else v for k, v in self.fields.items()}

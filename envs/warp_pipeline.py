@@ -77,6 +77,25 @@ def task_model(sys: Any, keep: tuple[str, ...] = ()) -> Any:
 WARP_KEEPS = ("iterations", "ls_iterations")
 
 
+def shared_fields(template: Any) -> dict[str, Any]:
+    """MJX-Warp's shared (not per-world) Data fields of `template` (an mjx.Data made with
+    impl='warp'): name -> (shape, fill value, dtype) where the array is one value throughout
+    (the contact buffer: zeros, -1 addresses), else the array itself. Built inside a traced
+    step from this, a buffer of naconmax contacts is no baked constant."""
+    from mujoco.mjx.warp import types as warp_types
+
+    fields: dict[str, Any] = {}
+    for name, batched in warp_types._BATCH_DIM["Data"].items():
+        value = getattr(template._impl, name, None)
+        if batched or not isinstance(value, jax.Array):
+            continue
+        host = np.asarray(value)
+        uniform = host.size == 0 or bool((host == host.flat[0]).all())
+        fill = host.flat[0] if host.size else 0
+        fields[name] = (host.shape, fill, host.dtype) if uniform else value
+    return fields
+
+
 def _quaternion_slices(mj_model: Any) -> list[tuple[int, int]]:
     """qpos slices holding unit quaternions (free joints' orientation, ball joints)."""
     import mujoco
@@ -104,7 +123,6 @@ class WarpPipeline:
         from mujoco import mjx
         from mujoco.mjx.third_party.mujoco_warp._src import io as mjwp_io
         from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
-        from mujoco.mjx.warp import types as warp_types
 
         if worlds < 1:
             raise ValueError(f"worlds must be >= 1, got {worlds}")
@@ -123,18 +141,7 @@ class WarpPipeline:
         self.nconmax = int(mjwp_io._default_nconmax(mj_model))
         self.worlds = int(worlds)
         self.template = mjx.make_data(mj_model, impl="warp", naconmax=self.nconmax * self.worlds)
-        # Shared scratch fields, as (shape, fill value, dtype) where the template's array is one
-        # value throughout (the contact buffer: zeros, -1 addresses), else the array itself:
-        # built inside the traced step, a buffer of naconmax contacts is not a baked constant.
-        self.scratch: dict[str, Any] = {}
-        for name, batched in warp_types._BATCH_DIM["Data"].items():
-            value = getattr(self.template._impl, name, None)
-            if batched or not isinstance(value, jax.Array):
-                continue
-            host = np.asarray(value)
-            uniform = host.size == 0 or bool((host == host.flat[0]).all())
-            fill = host.flat[0] if host.size else 0
-            self.scratch[name] = (host.shape, fill, host.dtype) if uniform else value
+        self.scratch = shared_fields(self.template)  # rebuilt inside each traced step
         self.template = self._without_scratch(self.template)  # per-world fields of one world
         self._quats = _quaternion_slices(mj_model)
 
