@@ -39,6 +39,8 @@ class _V4(PipelineEnv):
 
     xml: str
     frame_skip: int
+    reset_noise: float  # gymnasium's reset_noise_scale c: qpos + U(-c, c), qvel + U(-c, c)
+    normal_qvel = False  # qvel + c N(0, 1) instead (HalfCheetah-v4, Ant-v4)
 
     def __init__(self, backend: str = "mjx", **kwargs: Any) -> None:
         mj = mujoco.MjModel.from_xml_path(asset(self.xml))  # unfused, as gymnasium's
@@ -60,6 +62,16 @@ class _V4(PipelineEnv):
         return self._ctrl_lo + 0.5 * (jnp.clip(action, -1.0, 1.0) + 1.0) * (
             self._ctrl_hi - self._ctrl_lo
         )
+
+    def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """gymnasium's reset noise around init_qpos and a zero init_qvel."""
+        k1, k2 = jax.random.split(rng)
+        nq, nv = self.sys.q_size(), self.sys.qd_size()
+        c = self.reset_noise
+        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-c, maxval=c)
+        if self.normal_qvel:
+            return q, c * jax.random.normal(k2, (nv,))
+        return q, jax.random.uniform(k2, (nv,), minval=-c, maxval=c)
 
     def reset(self, rng: jax.Array) -> State:
         ps = self.init(*self.reset_state(rng))
@@ -87,13 +99,7 @@ class InvertedPendulumV4(_V4):
     """obs [qpos, qvel] (4); reward 1 a step; terminated when |qpos[1]| > 0.2 or the obs is not
     finite; reset qpos, qvel + U(-0.01, 0.01); frame skip 2."""
 
-    xml, frame_skip = "inverted_pendulum.xml", 2
-
-    def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        k1, k2 = jax.random.split(rng)
-        nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-0.01, maxval=0.01)
-        return q, jax.random.uniform(k2, (nv,), minval=-0.01, maxval=0.01)
+    xml, frame_skip, reset_noise = "inverted_pendulum.xml", 2, 0.01
 
     def obs(self, ps: Any) -> jax.Array:
         return jnp.concatenate([ps.q, ps.qd])
@@ -107,13 +113,7 @@ class HalfCheetahV4(_V4):
     """obs [qpos[1:], qvel] (17); reward dx/dt - 0.1 |a|^2 (a the action in ctrlrange, here
     [-1, 1]); never terminates; reset qpos + U(-0.1, 0.1), qvel + 0.1 N(0, 1); frame skip 5."""
 
-    xml, frame_skip = "half_cheetah.xml", 5
-
-    def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        k1, k2 = jax.random.split(rng)
-        nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-0.1, maxval=0.1)
-        return q, 0.1 * jax.random.normal(k2, (nv,))
+    xml, frame_skip, reset_noise, normal_qvel = "half_cheetah.xml", 5, 0.1, True
 
     def obs(self, ps: Any) -> jax.Array:
         return jnp.concatenate([ps.q[1:], ps.qd])
@@ -130,16 +130,10 @@ class _Walker(_V4):
     when unhealthy (z = qpos[1], angle = qpos[2] outside their ranges; Hopper also any of
     [qpos, qvel][2:] outside (-100, 100)); reset qpos, qvel + U(-5e-3, 5e-3); frame skip 4."""
 
-    frame_skip = 4
+    frame_skip, reset_noise = 4, 5e-3
     z_range: tuple[float, float]
     angle_range: tuple[float, float]
     state_range: tuple[float, float] | None = None
-
-    def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        k1, k2 = jax.random.split(rng)
-        nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-5e-3, maxval=5e-3)
-        return q, jax.random.uniform(k2, (nv,), minval=-5e-3, maxval=5e-3)
 
     def obs(self, ps: Any) -> jax.Array:
         return jnp.concatenate([ps.q[1:], jnp.clip(ps.qd, -10.0, 10.0)])

@@ -49,13 +49,7 @@ class AntV4(_Contact):
     qpos[2] is outside [0.2, 1.0]. Reset: qpos + U(-0.1, 0.1), qvel + 0.1 N(0, 1); frame
     skip 5."""
 
-    xml, frame_skip = "ant.xml", 5
-
-    def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        k1, k2 = jax.random.split(rng)
-        nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-0.1, maxval=0.1)
-        return q, 0.1 * jax.random.normal(k2, (nv,))
+    xml, frame_skip, reset_noise, normal_qvel = "ant.xml", 5, 0.1, True
 
     def obs_with(self, ps: Any, cfrc_ext: jax.Array) -> jax.Array:
         return jnp.concatenate([ps.q[2:], ps.qd, jnp.clip(cfrc_ext, -1.0, 1.0).ravel()])
@@ -83,16 +77,10 @@ class HumanoidV4(_Contact):
     Newton's here (same iterations), on the same constraint problem (the gaps this leaves are
     measured in tests/test_gym_v4.py)."""
 
-    xml, frame_skip = "humanoid.xml", 5
+    xml, frame_skip, reset_noise = "humanoid.xml", 5, 0.01
 
     def adapt(self, mj: mujoco.MjModel) -> None:
         mj.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
-
-    def reset_state(self, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        k1, k2 = jax.random.split(rng)
-        nq, nv = self.sys.q_size(), self.sys.qd_size()
-        q = self.q0 + jax.random.uniform(k1, (nq,), minval=-0.01, maxval=0.01)
-        return q, jax.random.uniform(k2, (nv,), minval=-0.01, maxval=0.01)
 
     def obs_with(self, ps: Any, cfrc_ext: jax.Array) -> jax.Array:
         parts = [ps.q[2:], ps.qd, ps._impl.cinert.ravel(), ps.cvel.ravel(), ps.qfrc_actuator]

@@ -141,27 +141,23 @@ PAPER_PROTOCOL: dict[str, Any] = dict(
 def preset_for(env: str, preset: str | None) -> dict[str, Any]:
     """The overrides for `preset` (or the env's own preset, or none); `paper`: the paper's
     algorithm values (PAPER) at the env's own scale, or, on gymnasium's v4 tasks, at the paper's
-    protocol (PAPER_PROTOCOL, with the task's own episode length)."""
+    protocol (PAPER_PROTOCOL). The episode length stays the task's (Reacher-v4: gymnasium's 50)
+    whatever preset runs it."""
+    own = PRESETS.get(env, {})
     if preset == "paper":
-        own = PRESETS.get(env, {})
-        if env.endswith("-v4"):
-            scale = {**PAPER_PROTOCOL, **{k: own[k] for k in ("episode_length",) if k in own}}
-        else:
-            scale = {k: v for k, v in own.items() if k in SCALE}
-        return {**scale, **PAPER}
-    name = preset if preset is not None else env
-    if preset is not None and preset not in PRESETS:
+        scale = PAPER_PROTOCOL if env.endswith("-v4") else {k: own[k] for k in SCALE if k in own}
+        chosen = {**scale, **PAPER}
+    elif preset is None or preset in PRESETS:
+        chosen = dict(PRESETS.get(preset or env, {}))
+    else:
         from fpdrl_mjx.config import ConfigError
 
         raise ConfigError(
             f"--preset: got {preset!r}, expected one of "
             + ", ".join([*(p for p in PRESETS if not p.startswith("dmc/")), "dmc/...", "paper"])
         )
-    chosen = dict(PRESETS.get(name, {}))
-    # The episode length is the task's (Reacher-v4: gymnasium's 50), whatever preset runs it.
-    own = PRESETS.get(env, {})
-    if "episode_length" in own and "episode_length" not in chosen:
-        chosen["episode_length"] = own["episode_length"]
+    if "episode_length" in own:
+        chosen.setdefault("episode_length", own["episode_length"])
     return chosen
 
 
