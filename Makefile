@@ -2,8 +2,8 @@
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-# Test files run in parallel, one worker per core of a 2-core CI machine (a file's tests share a
-# worker: its module fixtures are built once).
+# Tests run in parallel, one worker per core of a 2-core CI machine, spread one by one; tests
+# that share a module fixture stay on one worker (tests/conftest.py groups them).
 WORKERS ?= 2
 
 .PHONY: install test test-fast lint format smoke clean
@@ -17,10 +17,10 @@ install:
 	  (apt-get update -qq && apt-get install -y -qq libosmesa6 >/dev/null) || echo "note: could not install libosmesa6 (needed only for --video on CPU)"; fi
 
 test:
-	$(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q -n $(WORKERS) --dist loadgroup
 
 test-fast:
-	$(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile -m "not slow"
+	$(BIN)/python -m pytest -q -n $(WORKERS) --dist loadgroup -m "not slow"
 
 lint:
 	$(BIN)/ruff check . && $(BIN)/ruff format --check .

@@ -23,10 +23,37 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     if _MASTER == os.getpid():
         atexit.register(shutil.rmtree, SESSION_CACHE, ignore_errors=True)
 os.environ.setdefault("FPDRL_MJX_CACHE", SESSION_CACHE)
+# Most tests spend their time in XLA compiling small programs that then run for a fraction of a
+# second, so they compile with JAX's `jax_disable_most_optimizations` (LLVM at -O0, no expensive
+# passes: the same program, rounded differently in places; ~1.6x quicker to compile, 2-3x
+# slower to run). Tests whose time is in running (the learning runs; MJX physics stepped hundreds of times) are marked `optimized`
+# and compile as a user's run does. Set per test before its fixtures (`pytest_runtest_setup`),
+# in this process and, through the environment, in the run.py processes a test starts.
+UNOPTIMIZED_ENV = "JAX_DISABLE_MOST_OPTIMIZATIONS"
 warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
 
 
-@pytest.fixture(scope="module")
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    import jax
+
+    fast_compile = item.get_closest_marker("optimized") is None
+    os.environ[UNOPTIMIZED_ENV] = "1" if fast_compile else "0"
+    jax.config.update("jax_disable_most_optimizations", fast_compile)
+
+
+def pytest_collection_modifyitems(items):
+    """`make test` spreads the tests over the workers one by one (`--dist loadgroup`), but the
+    tests that share a module-scoped fixture (a training run, a compiled env) stay on one worker,
+    in one group per file, so that fixture is built once."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d[-1].scope == "module" for d in defs):
+            item.add_marker(pytest.mark.xdist_group(item.path.stem))
+
+
+@pytest.fixture(scope="session")
 def jax_cache():
     """The session's compilation cache folder (for the run.py processes a test starts)."""
     from pathlib import Path

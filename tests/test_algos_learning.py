@@ -22,6 +22,7 @@ BASELINES = [a for a in ALGOS if a not in ("fpdrl", "sac")]
 # 2.0, the actor's gradient ~1e-3) and recovers only slowly; its paper starts after 25k random
 # steps. A longer warm-up and a slower actor keep it on the smoke task's budget.
 OVERRIDES = {"td3": {"learning_starts": 1000, "actor_lr": 1e-4}}
+pytestmark = pytest.mark.optimized  # training runs: their time is in running (conftest.py)
 
 
 @pytest.mark.slow

@@ -16,6 +16,8 @@ gymnasium = pytest.importorskip("gymnasium")
 
 from envs import gym_v4  # noqa: E402
 
+pytestmark = pytest.mark.optimized  # MJX physics stepped hundreds of times (conftest.py)
+
 # name -> (steps, obs atol, obs rtol, reward atol, obs dim, cfrc_ext slice of the obs, its atol).
 # Measured on a CPU over these steps, the worst gaps of obs (the cfrc_ext part apart) / cfrc_ext /
 # reward: pendulum 2.8e-7 / - / 0; cheetah 2.5e-4 / - / 6.8e-6; hopper 3.8e-6 / - / 1.3e-5;

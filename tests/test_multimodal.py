@@ -15,6 +15,7 @@ import pytest
 from fpdrl_mjx.demos import multimodal
 
 SAMPLES = 4096
+pytestmark = pytest.mark.optimized  # the demo's two trainings: their time is in running
 
 
 @pytest.fixture(scope="module")

@@ -102,6 +102,7 @@ def run_a(tmp_path_factory, jax_cache):
 
 
 @pytest.mark.slow
+@pytest.mark.optimized
 def test_learns_inverted_pendulum(tmp_path):
     """`--preset smoke` (a small velocity Transformer, the logdet density) for its first 2400 env
     steps: the eval at 400, before learning starts, is the same seed's untrained policy (the
