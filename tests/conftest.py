@@ -25,10 +25,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 os.environ.setdefault("FPDRL_MJX_CACHE", SESSION_CACHE)
 # Most tests spend their time in XLA compiling small programs that then run for a fraction of a
 # second, so they compile with JAX's `jax_disable_most_optimizations` (LLVM at -O0, no expensive
-# passes: the same program, rounded differently in places; ~1.6x quicker to compile, 2-3x
-# slower to run). Tests whose time is in running (the learning runs; MJX physics stepped hundreds of times) are marked `optimized`
-# and compile as a user's run does. Set per test before its fixtures (`pytest_runtest_setup`),
-# in this process and, through the environment, in the run.py processes a test starts.
+# passes: the same program, rounded differently in places; ~1.6x quicker to compile, 2-3x slower
+# to run). Tests whose time is in running (the learning runs; MJX physics stepped hundreds of
+# times) are marked `optimized` and compile as a user's run does. Set per test before its
+# fixtures (`pytest_runtest_setup`), in this process and, through the environment, in the run.py
+# processes a test starts.
 UNOPTIMIZED_ENV = "JAX_DISABLE_MOST_OPTIMIZATIONS"
 warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
 
