@@ -244,17 +244,7 @@ def test_nan_env_is_reset_and_isolated(pendulum):
     assert is_reset_obs(bad_out.obs[1])
     assert np.isfinite(np.asarray(bad_out.physics.pipeline_state.qpos[1])).all()
 
-    others = np.array([0, 2, 3])
-    for field in EnvState.__dataclass_fields__:
-        if field == "key":
-            continue
-        pairs = zip(
-            jax.tree.leaves(getattr(bad_out, field)),
-            jax.tree.leaves(getattr(clean_out, field)),
-            strict=True,
-        )
-        for a, b in pairs:
-            np.testing.assert_array_equal(np.asarray(a)[others], np.asarray(b)[others], field)
+    assert_rows_equal(bad_out, clean_out, np.array([0, 2, 3]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -367,3 +357,14 @@ def test_reset_pool_starts_every_episode_from_its_own_draw():
     assert max(k for _, k in starts) >= 4  # several episodes per env, some pool redraws
     flat = np.stack(list(starts.values()))
     assert len(np.unique(flat.round(6), axis=0)) == len(flat)  # every start distinct
+
+
+def assert_rows_equal(a, b, rows) -> None:
+    """Every EnvState field but the key holds the same values in these env rows of a and b."""
+    for field in EnvState.__dataclass_fields__:
+        if field == "key":
+            continue
+        pairs = zip(jax.tree.leaves(getattr(a, field)), jax.tree.leaves(getattr(b, field)),
+                    strict=True)  # fmt: skip
+        for x, y in pairs:
+            np.testing.assert_array_equal(np.asarray(x)[rows], np.asarray(y)[rows], field)

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_envs import leaf_specs, reset_step_specs
+from test_envs import assert_rows_equal, leaf_specs, reset_step_specs
 
 import envs
 from envs.base import EnvState, episode_keys, initial_state, strong
@@ -164,13 +164,4 @@ def test_nan_env_is_reset_and_isolated(task):
     np.testing.assert_array_equal(bad_out.next_obs[1], 0.0)
     np.testing.assert_array_equal(bad_out.obs[1], state.next_obs_start[1])  # from the pool
     assert np.isfinite(np.asarray(bad_out.physics.data.qpos[1])).all()
-    for field in EnvState.__dataclass_fields__:
-        if field == "key":
-            continue
-        pairs = zip(
-            jax.tree.leaves(getattr(bad_out, field)),
-            jax.tree.leaves(getattr(clean_out, field)),
-            strict=True,
-        )
-        for a, b in pairs:
-            np.testing.assert_array_equal(np.asarray(a)[0], np.asarray(b)[0], field)
+    assert_rows_equal(bad_out, clean_out, 0)
