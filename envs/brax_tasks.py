@@ -18,10 +18,11 @@ def fused_pipeline_step(brax_env: Any) -> Any:
     Brax's MJX pipeline step runs `mjx.step` and then derives its own fields (q, qd, link
     transforms x, link velocities xd, contacts in Brax's format) after every one of the
     `n_frames` physics substeps, though no substep reads them: `mjx.step` works on the MJX data
-    alone, and the task reads them once, after the last. This runs `n_frames - 1` plain
-    `mjx.step`s and then Brax's own `pipeline.step` for the last substep, so the result is the
-    same state, computed with Brax's code, without the `n_frames - 1` unused conversions.
+    alone, and the task reads them once, after the last. This scans the `n_frames` plain
+    `mjx.step`s (one copy of the physics in the compiled program) and derives Brax's fields
+    once, as `brax.mjx.pipeline.step` does after its `mjx.step`.
     """
+    from brax.base import Motion, Transform
     from brax.mjx import pipeline as mjx_pipeline
     from mujoco import mjx
 
@@ -29,9 +30,16 @@ def fused_pipeline_step(brax_env: Any) -> Any:
 
     def step(pipeline_state: Any, action: jax.Array) -> Any:
         data = pipeline_state.replace(ctrl=action)
-        if n_frames > 1:
-            data = jax.lax.scan(lambda d, _: (mjx.step(sys_, d), None), data, None, n_frames - 1)[0]
-        return mjx_pipeline.step(sys_, data, action)
+        data = jax.lax.scan(lambda d, _: (mjx.step(sys_, d), None), data, None, n_frames)[0]
+        # brax.mjx.pipeline.step's fields, from the last substep's data
+        x = Transform(pos=data.xpos[1:], rot=data.xquat[1:])
+        cvel = Motion(vel=data.cvel[1:, 3:], ang=data.cvel[1:, :3])
+        offset = Transform.create(pos=data.xpos[1:, :] - data.subtree_com[sys_.body_rootid[1:]])
+        xd = offset.vmap().do(cvel)
+        if data.ncon > 0:
+            contact = data._impl.contact if hasattr(data, "_impl") else data.contact
+            data = data.replace(contact=mjx_pipeline._reformat_contact(sys_, contact))
+        return data.replace(q=data.qpos, qd=data.qvel, x=x, xd=xd)
 
     return step
 
