@@ -24,9 +24,13 @@ HERE = Path(__file__).resolve().parent
 def _cfg(tmp: Path, name: str, **kw):
     from test_loop import tiny
 
+    # The Gaussian actor: what is split over devices (envs, buffer, batch rows, each row's noise
+    # from its own key, the gradients' all-reduce) is the same for every actor, and its programs
+    # compile in a fraction of the flow's (the flow's rows: test_flow, test_sacflow).
     base = tiny(
-        num_envs=8, batch_size=32, total_steps=512, log_every=128, eval_every=0, eval_episodes=0
-    )
+        num_envs=8, batch_size=32, total_steps=512, log_every=128, eval_every=0, eval_episodes=0,
+        actor="gaussian",
+    )  # fmt: skip
     return dataclasses.replace(base, run_dir=str(tmp / name), **kw)
 
 
