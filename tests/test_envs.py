@@ -314,22 +314,22 @@ def test_point_truncates_and_scans():
 @pytest.mark.parametrize("name", ["inverted_pendulum"])
 def test_fused_substeps_give_brax_pipeline_results(name):
     # Brax's conversions once per env step instead of after each of n_frames substeps: the same
-    # trajectory as Brax's own pipeline, bit for bit (checked by hand for 30 steps of 4 envs of
-    # ant and hopper too; the pendulum is the cheapest to compile here).
-    fused = envs.make(name, fused_substeps=True)
-    plain = envs.make(name, fused_substeps=False)
-    assert fused.brax_env._n_frames > 1
+    # physics states as Brax's own pipeline step, every leaf bit for bit (checked by hand for
+    # 30 steps of 4 envs of ant and hopper too; the pendulum is the cheapest to compile here).
+    fused = envs.make(name, fused_substeps=True).brax_env
+    plain = envs.make(name, fused_substeps=False).brax_env
+    assert fused._n_frames > 1 and fused.pipeline_step is not plain.pipeline_step
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (12, 2, plain.action_size), minval=-1)
 
-    def roll(env):
-        def body(s, k):
-            s = env.step(s, jax.random.uniform(k, (2, env.action_size), minval=-1, maxval=1))
-            return s, (s.next_obs, s.reward, s.terminated)
+    def roll(benv):
+        ps0 = jax.vmap(plain.reset)(jax.random.split(jax.random.PRNGKey(0), 2)).pipeline_state
+        step = jax.vmap(benv.pipeline_step)
+        return jax.lax.scan(lambda ps, a: (lambda n: (n, n))(step(ps, a)), ps0, actions)[1]
 
-        s0 = env.reset(jax.random.PRNGKey(0), 2)
-        return jax.lax.scan(body, s0, jax.random.split(jax.random.PRNGKey(1), 12))[1]
-
-    for a, b in zip(jax.jit(lambda: roll(fused))(), jax.jit(lambda: roll(plain))(), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    a, b = jax.jit(lambda: roll(fused))(), jax.jit(lambda: roll(plain))()
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_reset_pool_starts_every_episode_from_its_own_draw():
