@@ -12,6 +12,7 @@ import numpy as np
 
 from fpdrl_mjx import __version__, parallel, rundir, sweep
 from fpdrl_mjx.checkpoint import Checkpointer
+from fpdrl_mjx.compiling import EvalProgram, compile_chunks
 from fpdrl_mjx.config import Config, ConfigError, RunControl
 from fpdrl_mjx.metrics import MetricsWriter
 from fpdrl_mjx.progress import Progress, log_line
@@ -97,17 +98,17 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
 
     ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints, save_buffer=cfg.checkpoint_buffer)
     t0 = time.perf_counter()
-    if resuming:
-        try:
-            state = ckpt.restore(s.abstract_state(), control.checkpoint_step)
-        except BaseException:
-            ckpt.close()  # else Orbax's threads outlive the failed resume
-            raise
-    else:
-        state = s.init_state()
-    start = int(np.max(state.env_steps))
-    lengths = chunk_lengths(cfg, start // cfg.num_envs)
-    chunk_fns, eval_fn, compile_s = compile_programs(s, state, lengths[:1], say)
+    try:
+        state = ckpt.restore(s.abstract_state(), control.checkpoint_step) if resuming else None
+        state = s.init_state() if state is None else state
+        start = int(np.max(state.env_steps))
+        lengths = chunk_lengths(cfg, start // cfg.num_envs)
+        chunk_fns, compile_s = compile_chunks(s, state, lengths[:1], say)
+    except BaseException:
+        ckpt.close()  # else Orbax's threads outlive the failed start
+        raise
+    # The eval program compiles while the first chunks run.
+    eval_fn = EvalProgram(s, state, say) if cfg.eval_episodes > 0 else make_eval_fn(s)
 
     result = Result(state=None, run_dir=run_dir, compile_s=compile_s)
     writer = MetricsWriter(run_dir, resume=resuming, resume_step=start) if primary else None
@@ -137,7 +138,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
             while not schedule.finished(iters_done):
                 n = schedule.chunk_iters(iters_done)
                 if n not in chunk_fns:  # the last chunk, shorter: its own program
-                    chunk_fns.update(compile_programs(s, state, [n], say, eval_too=False)[0])
+                    chunk_fns.update(compile_chunks(s, state, [n], say)[0])
                 t = time.perf_counter()
                 state, metrics = chunk_fns[n](state, s.hyper)
                 ms = per_member(cfg, metrics)  # the one host sync of a chunk
@@ -179,6 +180,8 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
         if writer is not None:
             writer.close()
         ckpt.close()
+        if isinstance(eval_fn, EvalProgram):
+            eval_fn.close()
     if result.interrupted:
         say(f"stopped at env step {env_steps}; resume with: python run.py --restore {run_dir}")
     mem = peak_memory_gb()
@@ -205,28 +208,6 @@ def check_resumable(cfg: Config, control: RunControl, latest: int | None) -> Non
             f"--total-steps: the run already has {latest} env steps of its {cfg.total_steps}; "
             "give a larger --total-steps to train on"
         )
-
-
-def compile_programs(
-    s: Setup, state: Any, lengths: list[int], say, *, eval_too: bool = True
-) -> tuple[dict[int, Any], Any, float]:
-    """Compile train_chunk for `state` at each chunk length (and the eval program), saying so
-    first; returns {length: program}, the eval program and the train_chunk compile seconds."""
-    t = time.perf_counter()
-    fns = {}
-    for n in lengths:
-        what = "" if n == s.cfg.iters_per_chunk() else f", {n} steps for the last chunk"
-        say(f"compiling the training program (train_chunk{what}) ...")
-        fns[n] = s.programs.train_chunk.lower(state, s.hyper, n).compile()
-    compile_s = time.perf_counter() - t
-    say(f"compiled train_chunk in {compile_s:.1f} s")
-    eval_fn = make_eval_fn(s)
-    if eval_too and s.cfg.eval_episodes > 0:
-        t_eval = time.perf_counter()
-        say("compiling the evaluation program ...")
-        eval_fn = eval_fn.lower(state.learner.actor, state.obs_norm, eval_key(s.cfg, 0)).compile()
-        say(f"compiled the evaluation in {time.perf_counter() - t_eval:.1f} s")
-    return fns, eval_fn, compile_s
 
 
 def start_notes(cfg: Config) -> list[str]:

@@ -1,0 +1,106 @@
+"""Compiling a run's programs: train_chunk first, then the eval program on a thread of its own
+while the first chunks run, so that a run's wait before its first chunk is train_chunk's compile
+alone. (Not beside train_chunk's compile: on a GPU both would autotune their kernels on the one
+device at once, and train_chunk's choices would be timed on a busy GPU.)
+
+XLA compiles without holding Python's GIL, and a chunk's wait for the device releases it, so the
+eval compile overlaps the training. The eval program is lowered from the shapes and layouts of
+the state's actor and normaliser, taken before the first chunk consumes (donates) the state.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+
+from fpdrl_mjx.setup import Setup, eval_key, make_eval_fn
+
+
+class Background:
+    """`build()` running on a daemon thread; `wait()` returns its result or raises its error."""
+
+    def __init__(self, build: Callable[[], Any], name: str) -> None:
+        self._result: Any = None
+        self._error: BaseException | None = None
+        self.seconds = 0.0
+
+        def run() -> None:
+            t = time.perf_counter()
+            try:
+                self._result = build()
+            except BaseException as e:  # handed to the waiting thread
+                self._error = e
+            self.seconds = time.perf_counter() - t
+
+        self._thread = threading.Thread(target=run, name=name, daemon=True)
+        self._thread.start()
+
+    def done(self) -> bool:
+        return not self._thread.is_alive()
+
+    def join(self) -> None:
+        """Wait for `build` to end, whatever its outcome (a compile is not interruptible)."""
+        self._thread.join()
+
+    def wait(self) -> Any:
+        self.join()
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+
+class EvalProgram:
+    """The run's compiled eval program, compiling in the background from construction on; the
+    first call waits for it (and says how long it took, if it was still compiling)."""
+
+    def __init__(self, s: Setup, state: Any, say: Callable[[str], None]) -> None:
+        self._say = say
+        self._fn: Any = None
+        args = (state.learner.actor, state.obs_norm)
+        specs = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), args
+        )
+        key = eval_key(s.cfg, 0)
+
+        def build() -> Any:
+            return make_eval_fn(s).lower(*specs, key).compile()
+
+        say("compiling the evaluation program (on a second thread, while training) ...")
+        self._pending = Background(build, "compile-eval")
+
+    def wait(self) -> Any:
+        """The compiled program (compile errors are raised here)."""
+        if self._fn is None:
+            waited = not self._pending.done()
+            t = time.perf_counter()
+            self._fn = self._pending.wait()
+            self._say(
+                f"compiled the evaluation in {self._pending.seconds:.1f} s"
+                + (f" (waited {time.perf_counter() - t:.1f} s for it)" if waited else "")
+            )
+        return self._fn
+
+    def __call__(self, *args: Any) -> Any:
+        return self.wait()(*args)
+
+    def close(self) -> None:
+        """Let a compile still running end before the run does (not mid-way through XLA)."""
+        self._pending.join()
+
+
+def compile_chunks(s: Setup, state: Any, lengths: list[int], say) -> tuple[dict[int, Any], float]:
+    """Compile train_chunk for `state` at each chunk length, saying so first; returns
+    {length: program} and the compile seconds."""
+    t = time.perf_counter()
+    fns = {}
+    for n in lengths:
+        what = "" if n == s.cfg.iters_per_chunk() else f", {n} steps for the last chunk"
+        say(f"compiling the training program (train_chunk{what}) ...")
+        fns[n] = s.programs.train_chunk.lower(state, s.hyper, n).compile()
+    compile_s = time.perf_counter() - t
+    say(f"compiled train_chunk in {compile_s:.1f} s")
+    return fns, compile_s
