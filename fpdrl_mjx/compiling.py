@@ -10,9 +10,9 @@ the state's actor and normaliser, taken before the first chunk consumes (donates
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import jax
@@ -20,42 +20,9 @@ import jax
 from fpdrl_mjx.setup import Setup, eval_key, make_eval_fn
 
 
-class Background:
-    """`build()` running on a daemon thread; `wait()` returns its result or raises its error."""
-
-    def __init__(self, build: Callable[[], Any], name: str) -> None:
-        self._result: Any = None
-        self._error: BaseException | None = None
-        self.seconds = 0.0
-
-        def run() -> None:
-            t = time.perf_counter()
-            try:
-                self._result = build()
-            except BaseException as e:  # handed to the waiting thread
-                self._error = e
-            self.seconds = time.perf_counter() - t
-
-        self._thread = threading.Thread(target=run, name=name, daemon=True)
-        self._thread.start()
-
-    def done(self) -> bool:
-        return not self._thread.is_alive()
-
-    def join(self) -> None:
-        """Wait for `build` to end, whatever its outcome (a compile is not interruptible)."""
-        self._thread.join()
-
-    def wait(self) -> Any:
-        self.join()
-        if self._error is not None:
-            raise self._error
-        return self._result
-
-
 class EvalProgram:
-    """The run's compiled eval program, compiling in the background from construction on; the
-    first call waits for it (and says how long it took, if it was still compiling)."""
+    """The run's compiled eval program, compiling on a thread of its own from construction on;
+    the first call waits for it (and says how long it took, and how long it waited)."""
 
     def __init__(self, s: Setup, state: Any, say: Callable[[str], None]) -> None:
         self._say = say
@@ -66,20 +33,22 @@ class EvalProgram:
         )
         key = eval_key(s.cfg, 0)
 
-        def build() -> Any:
-            return make_eval_fn(s).lower(*specs, key).compile()
+        def build() -> tuple[Any, float]:
+            t = time.perf_counter()
+            return make_eval_fn(s).lower(*specs, key).compile(), time.perf_counter() - t
 
         say("compiling the evaluation program (on a second thread, while training) ...")
-        self._pending = Background(build, "compile-eval")
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="compile-eval")
+        self._pending = self._pool.submit(build)
 
     def wait(self) -> Any:
-        """The compiled program (compile errors are raised here)."""
+        """The compiled program (a compile error is raised here)."""
         if self._fn is None:
             waited = not self._pending.done()
             t = time.perf_counter()
-            self._fn = self._pending.wait()
+            self._fn, seconds = self._pending.result()
             self._say(
-                f"compiled the evaluation in {self._pending.seconds:.1f} s"
+                f"compiled the evaluation in {seconds:.1f} s"
                 + (f" (waited {time.perf_counter() - t:.1f} s for it)" if waited else "")
             )
         return self._fn
@@ -89,7 +58,7 @@ class EvalProgram:
 
     def close(self) -> None:
         """Let a compile still running end before the run does (not mid-way through XLA)."""
-        self._pending.join()
+        self._pool.shutdown(wait=True)
 
 
 def compile_chunks(s: Setup, state: Any, lengths: list[int], say) -> tuple[dict[int, Any], float]:

@@ -99,8 +99,10 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints, save_buffer=cfg.checkpoint_buffer)
     t0 = time.perf_counter()
     try:
-        state = ckpt.restore(s.abstract_state(), control.checkpoint_step) if resuming else None
-        state = s.init_state() if state is None else state
+        if resuming:
+            state = ckpt.restore(s.abstract_state(), control.checkpoint_step)
+        else:
+            state = s.init_state()
         start = int(np.max(state.env_steps))
         lengths = chunk_lengths(cfg, start // cfg.num_envs)
         chunk_fns, compile_s = compile_chunks(s, state, lengths[:1], say)
