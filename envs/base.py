@@ -104,20 +104,25 @@ def select(mask: jax.Array, on_true: Any, on_false: Any) -> Any:
 
 
 def reset_batch(reset_fn: ResetFn, key: jax.Array, num_envs: int) -> EnvState:
-    """The EnvState of `num_envs` fresh envs with global indices 0..num_envs-1: episode 0's
-    initial states, and episode 1's drawn in advance (the reset pool)."""
+    """The EnvState of `num_envs` fresh envs with global indices 0..num_envs-1, in episode 0's
+    initial states. Their reset pool starts empty: the first step on which an env finishes
+    draws episode 1's states (finish_step's redraw), so a reset holds one copy of the physics."""
     env_id = jnp.arange(num_envs, dtype=jnp.int32)
     zeros = jnp.zeros((num_envs,), jnp.int32)
     physics, obs = reset_fn(episode_keys(key, env_id, zeros))
-    pool = reset_fn(episode_keys(key, env_id, zeros + 1))
-    return initial_state(physics, obs, key, env_id, pool)
+    return initial_state(physics, obs, key, env_id)
 
 
 def initial_state(
-    physics: Any, obs: jax.Array, key: jax.Array, env_id: jax.Array, pool: tuple[Any, jax.Array]
+    physics: Any,
+    obs: jax.Array,
+    key: jax.Array,
+    env_id: jax.Array,
+    pool: tuple[Any, jax.Array] | None = None,
 ) -> EnvState:
     """Wraps a freshly reset batch into an EnvState with step-compatible dtypes; `pool` is
-    (physics, obs) of each env's next initial state."""
+    (physics, obs) of each env's next initial state, or None: an empty pool (its entries marked
+    used, holding copies of the current states), drawn when first needed."""
     n = obs.shape[0]
     obs = jnp.asarray(obs, jnp.float32)
     zf = jnp.zeros((n,), jnp.float32)
@@ -137,9 +142,9 @@ def initial_state(
         done_length=zi,
         env_id=env_id.astype(jnp.int32),
         episode=zi,
-        next_physics=pool[0],
-        next_obs_start=jnp.asarray(pool[1], jnp.float32),
-        next_fresh=jnp.ones((n,), jnp.bool_),
+        next_physics=physics if pool is None else pool[0],
+        next_obs_start=obs if pool is None else jnp.asarray(pool[1], jnp.float32),
+        next_fresh=jnp.full((n,), pool is not None, jnp.bool_),
         key=key,
     )
 
@@ -160,11 +165,11 @@ def finish_step(
     (False where the simulation blew up). The pre-reset observation survives as next_obs.
 
     Auto-reset from a pool: each env holds its next episode's initial state, drawn in advance.
-    A finished env takes it; the pool is redrawn (one batched reset, for the used entries) only
-    when an env finishes whose entry is already used, so a batched reset runs once per "wave"
-    of finishing envs instead of at every step on which any env finishes. Every episode still
-    starts from its own fresh draw: episode k of env i from episode_keys(key, i, k), whenever
-    it is drawn.
+    A finished env takes it; the pool is (re)drawn (one batched reset, for the used entries)
+    only when an env finishes whose entry is used (at the first finish, then rarely), so a
+    batched reset runs once per "wave" of finishing envs instead of at every step on which any
+    env finishes. Every episode still starts from its own fresh draw: episode k of env i from
+    episode_keys(key, i, k), whenever it is drawn.
     """
     nan = ~finite
     obs = jnp.asarray(obs, jnp.float32)
@@ -194,7 +199,7 @@ def finish_step(
             jnp.ones_like(state.next_fresh),
         )
 
-    # Redraw only when a finishing env would find its entry used (rare), take entries only
+    # Redraw only when a finishing env would find its entry used, take entries only
     # when some env finished (of any seed: see `anywhere`).
     pool = jax.lax.cond(anywhere(done & ~state.next_fresh), redraw, lambda: pool)
     pool_physics, pool_obs, fresh = pool

@@ -244,7 +244,11 @@ def test_nan_env_is_reset_and_isolated(pendulum):
     assert is_reset_obs(bad_out.obs[1])
     assert np.isfinite(np.asarray(bad_out.physics.pipeline_state.qpos[1])).all()
 
-    assert_rows_equal(bad_out, clean_out, np.array([0, 2, 3]))
+    # The other envs are untouched but for their reset pool, which the NaN env's finish drew
+    # (the pool starts empty): each row's own next episode.
+    rows = np.array([0, 2, 3])
+    assert_rows_equal(bad_out, clean_out, rows, skip=POOL)
+    assert bad_out.next_fresh[rows].all() and not clean_out.next_fresh.any()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -359,10 +363,14 @@ def test_reset_pool_starts_every_episode_from_its_own_draw():
     assert len(np.unique(flat.round(6), axis=0)) == len(flat)  # every start distinct
 
 
-def assert_rows_equal(a, b, rows) -> None:
-    """Every EnvState field but the key holds the same values in these env rows of a and b."""
+POOL = ("next_physics", "next_obs_start", "next_fresh")
+
+
+def assert_rows_equal(a, b, rows, skip=()) -> None:
+    """Every EnvState field but the key (and `skip`) holds the same values in these env rows of
+    a and b."""
     for field in EnvState.__dataclass_fields__:
-        if field == "key":
+        if field == "key" or field in skip:
             continue
         pairs = zip(jax.tree.leaves(getattr(a, field)), jax.tree.leaves(getattr(b, field)),
                     strict=True)  # fmt: skip

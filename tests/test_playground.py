@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_envs import assert_rows_equal, leaf_specs, reset_step_specs
+from test_envs import POOL, assert_rows_equal, leaf_specs, reset_step_specs
 
 import envs
 from envs.base import EnvState, episode_keys, initial_state, strong
@@ -47,13 +47,11 @@ class Task:
         return self.ref_reset(episode_keys(key, env_id, jnp.full((N,), episode, jnp.int32)))
 
     def start(self, key: jax.Array) -> EnvState:
-        """Our initial EnvState, from Playground's draws of episodes 0 and 1 (as
-        envs.base.reset_batch draws them): the tasks' resets are slow to compile, so only
-        test_reset_draws_playgrounds_initial_states compiles ours, for one task."""
-        spec = self.env._single_spec
-        first, pool = (strong(self.ref_start(key, k), spec) for k in (0, 1))
-        env_id = jnp.arange(N, dtype=jnp.int32)
-        return initial_state(first, first.obs, key, env_id, (pool, pool.obs))
+        """Our initial EnvState, from Playground's draws of episode 0 (as envs.base.reset_batch
+        draws them; the reset pool is drawn at the first finish): the tasks' resets are slow to
+        compile, so only test_reset_draws_playgrounds_initial_states compiles ours, for one task."""
+        first = strong(self.ref_start(key, 0), self.env._single_spec)
+        return initial_state(first, first.obs, key, jnp.arange(N, dtype=jnp.int32))
 
 
 @functools.cache
@@ -116,7 +114,7 @@ def test_matches_playground_with_auto_reset_and_truncation(task):
         np.testing.assert_array_equal(state.step_count, 0)
         np.testing.assert_array_equal(state.episode_return, 0.0)
         np.testing.assert_array_equal(state.episode, t // EPISODE)
-        # Episode 1 from the pool, episode 2 from its redraw (inside the step), and so on.
+        # Each episode from the pool, drawn inside the step when the envs finish.
         ref = task.ref_start(key, t // EPISODE)
         np.testing.assert_array_equal(state.obs, ref.obs)
         np.testing.assert_array_equal(state.physics.obs, ref.obs)
@@ -125,8 +123,8 @@ def test_matches_playground_with_auto_reset_and_truncation(task):
 
 
 def test_reset_draws_playgrounds_initial_states():
-    """Our compiled reset: episodes 0 and 1 of each env drawn by Playground's reset at their
-    keys, every leaf of the state as Task.start builds it (cartpole: the cheapest reset)."""
+    """Our compiled reset: episode 0 of each env drawn by Playground's reset at its key, every
+    leaf of the state as Task.start builds it (cartpole: the cheapest reset)."""
     task = get_task("CartpoleSwingup")
     key = jax.random.PRNGKey(3)
     ours = jax.jit(task.env.reset, static_argnums=1)(key, N)
@@ -151,7 +149,8 @@ def test_trees_are_dtype_stable():
 
 def test_nan_env_is_reset_and_isolated(task):
     action = jnp.full((N, task.env.action_size), 0.1, jnp.float32)
-    state = task.step(task.start(jax.random.PRNGKey(4)), action)
+    key = jax.random.PRNGKey(4)
+    state = task.step(task.start(key), action)
     data = state.physics.data
     bad = state.replace(
         physics=state.physics.replace(data=data.replace(qpos=data.qpos.at[1, 0].set(jnp.nan)))
@@ -162,6 +161,7 @@ def test_nan_env_is_reset_and_isolated(task):
     assert not bad_out.terminated[1] and not bad_out.truncated[1]
     assert bad_out.reward[1] == 0.0 and bad_out.step_count[1] == 0
     np.testing.assert_array_equal(bad_out.next_obs[1], 0.0)
-    np.testing.assert_array_equal(bad_out.obs[1], state.next_obs_start[1])  # from the pool
+    np.testing.assert_array_equal(bad_out.obs[1], task.ref_start(key, 1).obs[1])  # episode 1's
     assert np.isfinite(np.asarray(bad_out.physics.data.qpos[1])).all()
-    assert_rows_equal(bad_out, clean_out, 0)
+    assert_rows_equal(bad_out, clean_out, 0, skip=POOL)  # the pool: drawn by env 1's finish
+    np.testing.assert_array_equal(bad_out.next_obs_start[0], task.ref_start(key, 1).obs[0])
