@@ -64,7 +64,7 @@ class EnvState:
     episode: jax.Array  # [N] i32 index of each env's current episode (0 = the first)
     next_physics: Any  # [N] pre-drawn initial state of each env's next episode (the reset pool)
     next_obs_start: jax.Array  # [N, obs_dim] its observation
-    next_fresh: jax.Array  # [N] bool: that pre-drawn state is not yet used
+    next_fresh: jax.Array  # [N] bool: that state is drawn and not yet used (False: draw it)
     key: jax.Array  # constant PRNG key: episode k of env i starts from episode_keys(key, i, k)
 
 
@@ -113,16 +113,9 @@ def reset_batch(reset_fn: ResetFn, key: jax.Array, num_envs: int) -> EnvState:
     return initial_state(physics, obs, key, env_id)
 
 
-def initial_state(
-    physics: Any,
-    obs: jax.Array,
-    key: jax.Array,
-    env_id: jax.Array,
-    pool: tuple[Any, jax.Array] | None = None,
-) -> EnvState:
-    """Wraps a freshly reset batch into an EnvState with step-compatible dtypes; `pool` is
-    (physics, obs) of each env's next initial state, or None: an empty pool (its entries marked
-    used, holding copies of the current states), drawn when first needed."""
+def initial_state(physics: Any, obs: jax.Array, key: jax.Array, env_id: jax.Array) -> EnvState:
+    """Wraps a freshly reset batch into an EnvState with step-compatible dtypes, its reset pool
+    empty (every entry marked used, holding a copy of the current state), drawn when needed."""
     n = obs.shape[0]
     obs = jnp.asarray(obs, jnp.float32)
     zf = jnp.zeros((n,), jnp.float32)
@@ -142,9 +135,9 @@ def initial_state(
         done_length=zi,
         env_id=env_id.astype(jnp.int32),
         episode=zi,
-        next_physics=physics if pool is None else pool[0],
-        next_obs_start=obs if pool is None else jnp.asarray(pool[1], jnp.float32),
-        next_fresh=jnp.full((n,), pool is not None, jnp.bool_),
+        next_physics=physics,
+        next_obs_start=obs,
+        next_fresh=zb,
         key=key,
     )
 
