@@ -13,17 +13,14 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
-from fpdrl_mjx import __version__
-from fpdrl_mjx.types import TrainState, path_name
+from fpdrl_mjx import __version__, flat_tree
+from fpdrl_mjx.types import TrainState
 
 CHECKPOINT_DIR = "checkpoints"
 # Orbax's in-progress suffix (orbax.checkpoint._src.path.atomicity_types.TMP_DIR_SUFFIX).
 TMP_SUFFIX = ".orbax-checkpoint-tmp"
-_MAX_DIFFS_SHOWN = 3
 
 
 class CheckpointError(RuntimeError):
@@ -35,85 +32,6 @@ def _one_line(e: BaseException, limit: int = 240) -> str:
     lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
     text = f"{type(e).__name__}: {lines[0]}" if lines else type(e).__name__
     return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _flat_shapes(tree: Any) -> dict[str, tuple[tuple[int, ...], str]]:
-    """'a.b.0' -> (shape, dtype name) for every leaf; works on arrays, ShapeDtypeStructs and on
-    Orbax's metadata tree (nested dicts/lists of ArrayMetadata, with None for empty nodes)."""
-
-    def describe(leaf: Any) -> tuple[tuple[int, ...], str]:
-        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
-            leaf = jax.eval_shape(jax.random.key_data, leaf)  # Orbax stores a key's raw data
-        return tuple(leaf.shape), str(leaf.dtype)
-
-    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {path_name(path): describe(leaf) for path, leaf in flat}
-
-
-def _describe_mismatch(saved: dict, wanted: dict) -> str | None:
-    """One-line summary of how the saved leaves differ from the target's, or None if they agree."""
-    diffs = []
-    for name in sorted(wanted.keys() - saved.keys()):
-        diffs.append(f"{name} is missing from the checkpoint")
-    for name in sorted(saved.keys() - wanted.keys()):
-        diffs.append(f"the checkpoint has {name}, which this config lacks")
-    for name in sorted(wanted.keys() & saved.keys()):
-        (s_shape, s_dtype), (w_shape, w_dtype) = saved[name], wanted[name]
-        if s_shape != w_shape:
-            diffs.append(f"{name} has shape {s_shape}, this config needs {w_shape}")
-        elif s_dtype != w_dtype:
-            diffs.append(f"{name} has dtype {s_dtype}, this config needs {w_dtype}")
-    if not diffs:
-        return None
-    more = len(diffs) - _MAX_DIFFS_SHOWN
-    text = "; ".join(diffs[:_MAX_DIFFS_SHOWN])
-    return text + (f" (and {more} more differences)" if more > 0 else "")
-
-
-def _with_default_sharding(abstract: Any) -> Any:
-    """Gives every ShapeDtypeStruct without a sharding the default device.
-
-    jax.eval_shape leaves sharding=None, and then Orbax falls back to the sharding recorded in the
-    checkpoint: a checkpoint written on cuda:0 would fail to restore on a CPU-only machine.
-    """
-    default = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-
-    def fill(x: Any) -> Any:
-        if getattr(x, "sharding", None) is not None:
-            return x
-        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=default)
-
-    return jax.tree.map(fill, abstract)
-
-
-def _empty_like(abstract: Any) -> Any:
-    """Zeros of every leaf's shape and dtype, on its sharding: an empty buffer (size = ptr = 0)."""
-    return jax.tree.map(lambda s: jax.device_put(jnp.zeros(s.shape, s.dtype), s.sharding), abstract)
-
-
-def _pack(tree: Any) -> dict[str, Any]:
-    """Flat {'a.b.0': leaf} of the non-empty leaves: Orbax cannot write zero-size arrays, and MJX
-    data has some (e.g. `act` of a model without activations)."""
-    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {path_name(path): leaf for path, leaf in flat if not _is_empty(leaf)}
-
-
-def _is_empty(leaf: Any) -> bool:
-    return 0 in tuple(leaf.shape)
-
-
-def _unpack(flat: dict[str, Any], abstract: Any) -> Any:
-    """Inverse of `_pack` onto the structure of `abstract`; empty leaves become zeros."""
-    paths, treedef = jax.tree_util.tree_flatten_with_path(abstract)
-    leaves = []
-    for path, spec in paths:
-        name = path_name(path)
-        leaves.append(
-            jax.device_put(jnp.zeros(spec.shape, spec.dtype), spec.sharding)
-            if _is_empty(spec)
-            else flat[name]
-        )
-    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 def _to_json(obj: Any, what: str) -> Any:
@@ -191,7 +109,7 @@ class Checkpointer:
         tree = state if buffer_saved else state.replace(buffer=None)
         self._remove_stale_tmp_dirs()
         args = ocp.args.Composite(
-            state=ocp.args.StandardSave(_pack(tree)),
+            state=ocp.args.StandardSave(flat_tree.pack(tree)),
             config=ocp.args.JsonSave(config),
             metadata=ocp.args.JsonSave(meta),
         )
@@ -261,14 +179,16 @@ class Checkpointer:
         the default device). A checkpoint saved without its buffer gets an empty one."""
         step = self._resolve(step)
         buffer_saved = bool(self.read_metadata(step).get("buffer_saved", True))
-        target = _with_default_sharding(abstract_state)
+        target = flat_tree.with_default_sharding(abstract_state)
         wanted = target if buffer_saved else target.replace(buffer=None)
         try:
             saved_tree = self._mgr.item_metadata(step)["state"].tree
         except Exception as e:
             raise self._unreadable(step, e) from None
-        packed = _pack(wanted)
-        diff = _describe_mismatch(_flat_shapes(saved_tree), _flat_shapes(packed))
+        packed = flat_tree.pack(wanted)
+        diff = flat_tree.describe_mismatch(
+            flat_tree.flat_shapes(saved_tree), flat_tree.flat_shapes(packed)
+        )
         if diff is not None:
             raise CheckpointError(f"checkpoint at step {step} does not match this config: {diff}")
         try:
@@ -277,9 +197,9 @@ class Checkpointer:
             )["state"]
         except Exception as e:
             raise self._unreadable(step, e) from None
-        restored = _unpack(flat, wanted)
+        restored = flat_tree.unpack(flat, wanted)
         if not buffer_saved:
-            restored = restored.replace(buffer=_empty_like(target.buffer))
+            restored = restored.replace(buffer=flat_tree.empty_like(target.buffer))
         return restored
 
     def _unreadable(self, step: int, e: BaseException) -> CheckpointError:
