@@ -81,15 +81,18 @@ case "${1:-1}" in
         --checkpoint-every 0 --no-checkpoint-buffer --run-dir "$OUT"/regime_fpdrl 2>&1 \
         | grep -v -iE "warn|warp" | tail -4
       rm -rf "$OUT"/regime_fpdrl/checkpoints ;;
-  21) # issue 25: the flow actor's learning rate on ant (the smoke task's CPU study of
-      # 2026-12-18: 3e-4 its worst of three), FP-DRL at the ant preset, 3 members of one program
-      # (each gets a third of the updates a single run would: compare per update, and beside
-      # block 17's single run at 3e-4), MINUTES
+  21) # issue 25: one number of the flow's regime on ant, FP-DRL at the ant preset as members of
+      # one program (SWEEP, by default the actor's learning rate: the smoke task's CPU study of
+      # 2026-12-18 found 3e-4 its worst of three; SWEEP=init_alpha=1.0,0.1 next: the flow stayed
+      # near 60 from alpha 1 there); each member gets 1/n of the updates a single run would:
+      # compare per update, and beside block 17's single run; MINUTES
+      sweep=${SWEEP:-actor_lr=3e-4,1e-3,3e-3}
+      d="$OUT"/sweep_${sweep%%=*}
       timeout $((60 * ${MINUTES:-5} + 40)) python run.py --env ant --num-envs 2048 \
-        --sweep actor_lr=3e-4,1e-3,3e-3 --max-minutes "${MINUTES:-5}" --total-steps 400000000 \
+        --sweep "$sweep" --max-minutes "${MINUTES:-5}" --total-steps 400000000 \
         --eval-every 524288 --checkpoint-every 0 --no-checkpoint-buffer \
-        --run-dir "$OUT"/actor_lr 2>&1 | grep -v -iE "warn|warp" | tail -4
-      rm -rf "$OUT"/actor_lr/checkpoints ;;
+        --run-dir "$d" 2>&1 | grep -v -iE "warn|warp" | tail -4
+      rm -rf "$d"/checkpoints ;;
   16) # issue 26: the paper's comparison, ALGOS (two a call: 4 minutes each, compile included)
       # on ENV (halfcheetah, then ant), 3 seeds vmapped in one program each, the algo's defaults
       # over the env's preset; join every call's run dirs with python -m fpdrl_mjx.report
