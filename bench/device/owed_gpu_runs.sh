@@ -82,10 +82,10 @@ case "${1:-1}" in
         | grep -v -iE "warn|warp" | tail -4
       rm -rf "$OUT"/regime_fpdrl/checkpoints ;;
   21) # issue 25: one number of the flow's regime on ant, FP-DRL at the ant preset as members of
-      # one program (SWEEP, by default the actor's learning rate: the smoke task's CPU study of
-      # 2026-12-18 found 3e-4 its worst of three; SWEEP=init_alpha=1.0,0.1 next: the flow stayed
-      # near 60 from alpha 1 there); each member gets 1/n of the updates a single run would:
-      # compare per update, and beside block 17's single run; MINUTES
+      # one program (SWEEP, by default the actor's learning rate; SWEEP=init_alpha=1.0,0.1 next:
+      # from 1, alpha is still above 0.4 after a third of a 5-minute run); each member gets 1/n
+      # of the updates a single run would: compare per update, and beside block 17's single
+      # run; MINUTES
       sweep=${SWEEP:-actor_lr=3e-4,1e-3,3e-3}
       d="$OUT"/sweep_${sweep%%=*}
       timeout $((60 * ${MINUTES:-5} + 40)) python run.py --env ant --num-envs 2048 \
