@@ -1,6 +1,6 @@
 """The paper's evaluation metric over run dirs, printed as a Markdown table like its Table 1.
 
-Usage: ``python -m fpdrl_mjx.report RUN_DIR [RUN_DIR ...] [--decimals N]``
+Usage: ``python -m fpdrl_mjx.report RUN_DIR [RUN_DIR ...] [--decimals N] [--at-minutes M ...]``
 
 The metric (fp-drl.tex, Evaluation Protocol, after DACER and DSAC-T): for each seed, the highest
 ``eval_return`` among the evaluations within the last 10% of training steps; the table gives
@@ -18,6 +18,10 @@ flow+quantile is "FP-DRL", gaussian+mean is "SAC", any other pair (an ablation) 
 "ACTOR+CRITIC". Columns come in the paper's Table 1 order. A metrics.jsonl
 whose records carry a "seed" key (several seeds trained in one process) counts as one run per
 seed. The std is the sample standard deviation (ddof=1); a cell of one seed shows the mean only.
+
+``--at-minutes M [M ...]`` scores each seed instead at equal wall-clock, as the ant goal is set
+(against Brax PPO at 5 and 9 minutes): the highest eval_return among the records whose
+``wall_time_s`` (from the run's start, compile included) is at most 60 M; one table per M.
 
 Exit status: 0 with a table; 2 on bad input (a missing run dir, config.json or metrics.jsonl,
 invalid JSON), with one line on stderr; 1 when no run had an eval in its last 10%. Runs without
@@ -120,6 +124,22 @@ def paper_metric(records: Iterable[Mapping[str, Any]]) -> float:
     return max(window)
 
 
+def best_by_minutes(records: Iterable[Mapping[str, Any]], minutes: float) -> float:
+    """The highest eval_return among records with wall_time_s <= 60 * minutes (compile
+    included). Raises NoEvalError if no eval was logged by then."""
+    limit = 60.0 * minutes
+    window = [
+        ret
+        for r in records
+        if (w := _finite(r.get("wall_time_s"))) is not None
+        and w <= limit
+        and (ret := _finite(r.get("eval_return"))) is not None
+    ]
+    if not window:
+        raise NoEvalError(f"no eval_return by {minutes:g} minutes of wall-clock")
+    return max(window)
+
+
 def _warn(msg: str) -> None:
     print(f"warning: {msg}", file=sys.stderr)
 
@@ -148,8 +168,9 @@ def _read_run(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     return config, records
 
 
-def collect(run_dirs: Sequence[Path | str]) -> Results:
-    """The paper metric of every seed of every run, grouped env -> algorithm -> [values].
+def collect(run_dirs: Sequence[Path | str], minutes: float | None = None) -> Results:
+    """The paper metric of every seed of every run, grouped env -> algorithm -> [values]
+    (with `minutes`: the best eval by that much wall-clock, `best_by_minutes`, instead).
 
     A --sweep run gives one algorithm per variant ('FP-DRL gamma=0.97'), its seeds pooled.
     Raises ReportError on bad input; seeds without an eval in their last 10% are skipped with a
@@ -174,9 +195,17 @@ def collect(run_dirs: Sequence[Path | str]) -> Results:
                 f"{run_dir}[{label + ' ' if label else ''}seed={seed}]" if multi else str(run_dir)
             )
             try:
-                value = paper_metric(recs)
+                value = paper_metric(recs) if minutes is None else best_by_minutes(recs, minutes)
             except NoEvalError as e:
                 _warn(f"{name}: {e}; skipped")
+                continue
+            if minutes is not None:
+                ran = max(
+                    (w for w in (_finite(r.get("wall_time_s")) for r in recs) if w), default=0
+                )
+                if ran < 60.0 * minutes:
+                    _warn(f"{name}: ran {ran / 60:.1f} of the {minutes:g} minutes; scored on those")
+                results.setdefault(env, {}).setdefault(algo, []).append(value)
                 continue
             logged = max(s for s in (_finite(r.get("env_steps")) for r in recs) if s is not None)
             if total is not None and logged < (1.0 - LAST_FRACTION) * total:
@@ -206,7 +235,7 @@ def _columns(results: Results) -> list[str]:
     return first + sorted(a for a in seen if a not in ORDER)
 
 
-def markdown_table(results: Results, decimals: int = 1) -> str:
+def markdown_table(results: Results, decimals: int = 1, minutes: float | None = None) -> str:
     """Rows = env (sorted), columns = Table 1's (FP-DRL, DSAC-T, SAC, TD3, SAC-Flow, DACER)
     where present, then other algorithms (sorted).
 
@@ -232,10 +261,15 @@ def markdown_table(results: Results, decimals: int = 1) -> str:
                 text = f"**{text}**"
             cells.append(f"{text} (n={len(results[env][algo])})")
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    per_seed = (
+        "the highest eval_return within the last 10% of its logged env steps"
+        if minutes is None
+        else f"the highest eval_return by {minutes:g} minutes of wall-clock, compile included"
+    )
     lines.append("")
     lines.append(
-        "Per seed: the highest eval_return within the last 10% of its logged env steps; "
-        "cells: mean ± sample std across n seeds; best mean per task in bold."
+        f"Per seed: {per_seed}; cells: mean ± sample std across n seeds; best mean per task in "
+        "bold."
     )
     return "\n".join(lines) + "\n"
 
@@ -249,16 +283,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
     parser.add_argument("--decimals", type=int, default=1, help="digits after the point")
+    parser.add_argument(
+        "--at-minutes", type=float, nargs="+", metavar="M",
+        help="score each seed by its best eval within M minutes of wall-clock (compile "
+        "included) instead of the paper's last-10%% metric; one table per M",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    try:
-        results = collect(args.run_dirs)
-    except (ReportError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    if any(not (math.isfinite(m) and m > 0) for m in args.at_minutes or ()):
+        print("error: --at-minutes takes positive numbers of minutes", file=sys.stderr)
         return 2
-    if not results:
-        print("error: no run has an eval within its last 10% of training", file=sys.stderr)
-        return 1
-    sys.stdout.write(markdown_table(results, decimals=max(args.decimals, 0)))
+    decimals = max(args.decimals, 0)
+    tables = []
+    for minutes in args.at_minutes or [None]:
+        try:
+            results = collect(args.run_dirs, minutes)
+        except (ReportError, OSError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        if not results:
+            what = (
+                "within its last 10% of training" if minutes is None else f"by {minutes:g} minutes"
+            )
+            print(f"error: no run has an eval {what}", file=sys.stderr)
+            return 1
+        head = "" if minutes is None else f"By {minutes:g} minutes of wall-clock:\n\n"
+        tables.append(head + markdown_table(results, decimals, minutes))
+    sys.stdout.write("\n".join(tables))
     return 0
 
 

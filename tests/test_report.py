@@ -185,6 +185,55 @@ def test_unfinished_run_warns_but_counts(
     assert "total_steps" in capsys.readouterr().err
 
 
+def timed(evals: list[tuple[float, float]], last_wall_s: float) -> list[dict[str, Any]]:
+    """(wall_time_s, eval_return) records, then a training-only record at last_wall_s."""
+    recs = [{"env_steps": 100 * (i + 1), "wall_time_s": w, "eval_return": r}
+            for i, (w, r) in enumerate(evals)]  # fmt: skip
+    return recs + [{"env_steps": 100 * (len(evals) + 1), "wall_time_s": last_wall_s}]
+
+
+def test_best_by_minutes_counts_only_the_evals_logged_by_then() -> None:
+    recs = timed([(50.0, 3.0), (110.0, 9.0), (125.0, 5.0), (200.0, 40.0)], 600.0)
+    recs.insert(1, {"env_steps": 150, "wall_time_s": 70.0, "eval_return": None})  # NaN eval
+    assert report.best_by_minutes(recs, 2) == 9.0  # 110 s <= 120 s; the 125-s eval is not
+    assert report.best_by_minutes(recs, 3.5) == 40.0
+    with pytest.raises(report.NoEvalError, match="by 0.5 minutes"):
+        report.best_by_minutes(recs, 0.5)
+
+
+def test_cli_at_minutes_one_table_each_and_a_short_run_warned(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    kw = dict(env="ant", critic="quantile", actor="flow")
+    f0, f1 = (
+        timed([(60, 10), (300, 30), (500, 50)], 560),
+        timed([(60, 20), (290, 40), (530, 90)], 560),
+    )
+    runs = [
+        write_run(tmp_path, "f0", seed=0, records=f0, **kw),
+        write_run(tmp_path, "f1", seed=1, records=f1, **kw),
+        write_run(tmp_path, "s0", env="ant", actor="gaussian", critic="mean", seed=0,
+                  records=timed([(40, 5), (250, 60)], 280)),
+    ]  # fmt: skip
+    assert report.main([str(d) for d in runs] + ["--at-minutes", "5", "9"]) == 0
+    out, err = capsys.readouterr()
+    five, nine = out.split("By 9 minutes of wall-clock:")
+    assert five.startswith("By 5 minutes of wall-clock:")
+    assert "| ant | 35.0 ± 7.1 (n=2) | **60.0** (n=1) |" in five  # 30 and 40; 60
+    assert "| ant | **70.0 ± 28.3** (n=2) | 60.0 (n=1) |" in nine  # 50 and 90; 60
+    assert "by 5 minutes of wall-clock, compile included" in five
+    assert err.count("warning:") == 2 and "s0: ran 4.7 of the 5 minutes" in err  # and of the 9
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan"])
+def test_cli_at_minutes_refuses_what_is_not_a_duration(
+    runs: list[Path], value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert report.main([str(runs[0]), "--at-minutes", value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: --at-minutes takes positive numbers of minutes"
+
+
 def test_missing_dir_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert report.main([str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip()
