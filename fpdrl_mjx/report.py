@@ -200,9 +200,8 @@ def collect(run_dirs: Sequence[Path | str], minutes: float | None = None) -> Res
                 _warn(f"{name}: {e}; skipped")
                 continue
             if minutes is not None:
-                ran = max(
-                    (w for w in (_finite(r.get("wall_time_s")) for r in recs) if w), default=0
-                )
+                walls = (_finite(r.get("wall_time_s")) for r in recs)
+                ran = max((w for w in walls if w is not None), default=0.0)
                 if ran < 60.0 * minutes:
                     _warn(f"{name}: ran {ran / 60:.1f} of the {minutes:g} minutes; scored on those")
                 results.setdefault(env, {}).setdefault(algo, []).append(value)
