@@ -24,8 +24,9 @@ seed. The std is the sample standard deviation (ddof=1); a cell of one seed show
 ``wall_time_s`` (from the run's start, compile included) is at most 60 M; one table per M.
 
 Exit status: 0 with a table; 2 on bad input (a missing run dir, config.json or metrics.jsonl,
-invalid JSON), with one line on stderr; 1 when no run had an eval in its last 10%. Runs without
-such an eval are skipped with a one-line warning on stderr.
+invalid JSON), with one line on stderr; 1 when no run had an eval in its last 10% (with
+``--at-minutes``: by any of the times; a time by which none had one says "No eval yet.").
+Runs without such an eval are skipped with a one-line warning on stderr.
 """
 
 from __future__ import annotations
@@ -291,22 +292,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(not (math.isfinite(m) and m > 0) for m in args.at_minutes or ()):
         print("error: --at-minutes takes positive numbers of minutes", file=sys.stderr)
         return 2
-    decimals = max(args.decimals, 0)
-    tables = []
+    decimals, tables, found = max(args.decimals, 0), [], False
     for minutes in args.at_minutes or [None]:
         try:
             results = collect(args.run_dirs, minutes)
         except (ReportError, OSError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
-        if not results:
-            what = (
-                "within its last 10% of training" if minutes is None else f"by {minutes:g} minutes"
-            )
-            print(f"error: no run has an eval {what}", file=sys.stderr)
-            return 1
-        head = "" if minutes is None else f"By {minutes:g} minutes of wall-clock:\n\n"
-        tables.append(head + markdown_table(results, decimals, minutes))
+        found |= bool(results)
+        table = markdown_table(results, decimals, minutes) if results else "No eval yet.\n"
+        tables.append(
+            table if minutes is None else f"By {minutes:g} minutes of wall-clock:\n\n{table}"
+        )
+    if not found:
+        what = "by any of those times" if args.at_minutes else "within its last 10% of training"
+        print(f"error: no run has an eval {what}", file=sys.stderr)
+        return 1
     sys.stdout.write("\n".join(tables))
     return 0
 

@@ -223,6 +223,11 @@ def test_cli_at_minutes_one_table_each_and_a_short_run_warned(
     assert "| ant | **70.0 ± 28.3** (n=2) | 60.0 (n=1) |" in nine  # 50 and 90; 60
     assert "by 5 minutes of wall-clock, compile included" in five
     assert err.count("warning:") == 2 and "s0: ran 4.7 of the 5 minutes" in err  # and of the 9
+    # before the first eval (a GPU run's compile): said, and the later tables still printed
+    assert report.main([str(d) for d in runs] + ["--at-minutes", "0.5", "5"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("By 0.5 minutes of wall-clock:\n\nNo eval yet.\n") and "| ant |" in out
+    assert report.main([str(runs[0]), "--at-minutes", "0.5"]) == 1
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "nan"])
