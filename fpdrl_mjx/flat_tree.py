@@ -80,18 +80,15 @@ def pack(tree: Any) -> dict[str, Any]:
     """Flat {'a.b.0': leaf} of the non-empty leaves: Orbax cannot write zero-size arrays, and MJX
     data has some (e.g. `act` of a model without activations)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {path_name(path): leaf for path, leaf in flat if not is_empty(leaf)}
+    return {path_name(path): leaf for path, leaf in flat if not _is_empty(leaf)}
 
 
-def is_empty(leaf: Any) -> bool:
+def _is_empty(leaf: Any) -> bool:
     return 0 in tuple(leaf.shape)
 
 
 def unpack(flat: dict[str, Any], abstract: Any) -> Any:
     """Inverse of `pack` onto the structure of `abstract`; empty leaves become zeros."""
     paths, treedef = jax.tree_util.tree_flatten_with_path(abstract)
-    leaves = []
-    for path, spec in paths:
-        name = path_name(path)
-        leaves.append(_zeros(spec) if is_empty(spec) else flat[name])
+    leaves = [_zeros(spec) if _is_empty(spec) else flat[path_name(p)] for p, spec in paths]
     return jax.tree_util.tree_unflatten(treedef, leaves)

@@ -99,6 +99,17 @@ def _finite(value: Any) -> float | None:
     return float(value) if math.isfinite(value) else None
 
 
+def _number(record: Mapping[str, Any], key: str, missing: float) -> float:
+    """record[key] as a finite float, or `missing` where it is absent or not finite."""
+    value = _finite(record.get(key))
+    return missing if value is None else value
+
+
+def _evals(records: Iterable[Mapping[str, Any]], keep: Any) -> list[float]:
+    """The finite eval_returns of the records `keep(record)` accepts."""
+    return [ret for r in records if (ret := _finite(r.get("eval_return"))) is not None and keep(r)]
+
+
 def paper_metric(records: Iterable[Mapping[str, Any]]) -> float:
     """The highest eval_return among records with env_steps >= 0.9 * the largest env_steps.
 
@@ -112,11 +123,7 @@ def paper_metric(records: Iterable[Mapping[str, Any]]) -> float:
         raise NoEvalError("no record has env_steps")
     last = max(steps)
     start = (1.0 - LAST_FRACTION) * last
-    window = []
-    for r in records:
-        s, ret = _finite(r.get("env_steps")), _finite(r.get("eval_return"))
-        if s is not None and ret is not None and s >= start:
-            window.append(ret)
+    window = _evals(records, lambda r: _number(r, "env_steps", -math.inf) >= start)
     if not window:
         raise NoEvalError(
             f"no eval_return within the last 10% of training (env_steps >= {start:g} "
@@ -128,14 +135,7 @@ def paper_metric(records: Iterable[Mapping[str, Any]]) -> float:
 def best_by_minutes(records: Iterable[Mapping[str, Any]], minutes: float) -> float:
     """The highest eval_return among records with wall_time_s <= 60 * minutes (compile
     included). Raises NoEvalError if no eval was logged by then."""
-    limit = 60.0 * minutes
-    window = [
-        ret
-        for r in records
-        if (w := _finite(r.get("wall_time_s"))) is not None
-        and w <= limit
-        and (ret := _finite(r.get("eval_return"))) is not None
-    ]
+    window = _evals(records, lambda r: _number(r, "wall_time_s", math.inf) <= 60.0 * minutes)
     if not window:
         raise NoEvalError(f"no eval_return by {minutes:g} minutes of wall-clock")
     return max(window)
@@ -200,21 +200,29 @@ def collect(run_dirs: Sequence[Path | str], minutes: float | None = None) -> Res
             except NoEvalError as e:
                 _warn(f"{name}: {e}; skipped")
                 continue
-            if minutes is not None:
-                walls = (_finite(r.get("wall_time_s")) for r in recs)
-                ran = max((w for w in walls if w is not None), default=0.0)
-                if ran < 60.0 * minutes:
-                    _warn(f"{name}: ran {ran / 60:.1f} of the {minutes:g} minutes; scored on those")
-                results.setdefault(env, {}).setdefault(algo, []).append(value)
-                continue
-            logged = max(s for s in (_finite(r.get("env_steps")) for r in recs) if s is not None)
-            if total is not None and logged < (1.0 - LAST_FRACTION) * total:
-                _warn(
-                    f"{name}: logged only {logged:g} of total_steps {total:g}; scored on the "
-                    "last 10% of the steps it logged"
-                )
+            shortfall = _shortfall(recs, total, minutes)
+            if shortfall:
+                _warn(f"{name}: {shortfall}")
             results.setdefault(env, {}).setdefault(algo, []).append(value)
     return results
+
+
+def _shortfall(records: list[dict[str, Any]], total: float | None, minutes: float | None) -> str:
+    """What a run scored on less than it was meant to have: under 90% of total_steps logged
+    (the paper's metric) or a wall-clock shorter than `minutes`; "" when it had all of it."""
+    if minutes is not None:
+        walls = [w for w in (_finite(r.get("wall_time_s")) for r in records) if w is not None]
+        ran = max(walls, default=0.0)
+        if ran >= 60.0 * minutes:
+            return ""
+        return f"ran {ran / 60:.1f} of the {minutes:g} minutes; scored on those"
+    logged = max(s for s in (_finite(r.get("env_steps")) for r in records) if s is not None)
+    if total is None or logged >= (1.0 - LAST_FRACTION) * total:
+        return ""
+    return (
+        f"logged only {logged:g} of total_steps {total:g}; scored on the last 10% of the steps "
+        "it logged"
+    )
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
