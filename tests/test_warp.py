@@ -60,6 +60,11 @@ def test_ant_steps_like_mujoco_c():
     assert np.isfinite(np.asarray(state.obs)).all()
 
 
+# Compiled as a user's run is: at LLVM -O0 (the tests' fast-compile mode) XLA:CPU (jaxlib 0.10.2)
+# computes a NaN actor gradient for one member of this two-seed program, with JAX physics too,
+# where the same program optimised, and each seed's single-seed program at -O0, give finite
+# equal values. The test's subject is the Warp env in the loop, not XLA's -O0 code generation.
+@pytest.mark.optimized
 def test_warp_env_in_the_training_loop():
     """Two seeds (vmapped), short episodes through the auto-reset pool, learning on, 2 chunks:
     one trace, the carry's types stable, finite metrics, episodes that end and restart. (Warp's
