@@ -49,6 +49,7 @@ TASKS: dict[str, tuple[str, str]] = {
     "Humanoid-v4": ("brax", "Humanoid-v4"),
     "multimodal": ("toy", "Multimodal"),
     "point": ("toy", "PointMass"),
+    "cartpole": ("toy", "CartPole"),
 }
 TASKS.update({f"dmc/{own}": ("playground", own) for own in DMC_NAMES})
 

@@ -114,3 +114,63 @@ class PointMass:
             reset_fn=self._reset_physics,
             episode_length=self.episode_length,
         )
+
+
+class CartPole:
+    """Continuous cart-pole balancing (Barto, Sutton & Anderson 1983; gymnasium's CartPole
+    equations), the pure-JAX counterpart of `inverted_pendulum` for trainer tests.
+
+    obs = [x, theta, x_dot, theta_dot]; action in [-1, 1] scales a force of `force` N on the
+    cart; reward 1 per step; terminates when |theta| > 0.2 rad (as Brax's inverted_pendulum)
+    or |x| > 2.4 m; initial state uniform in [-0.05, 0.05]^4; explicit Euler at `dt` (Brax's
+    inverted_pendulum steps at 0.04 s too). Its programs compile in a fraction of the MJX
+    task's time, so the baselines' learning tests run on it.
+    """
+
+    obs_size = 4
+    action_size = 1
+
+    def __init__(self, episode_length: int = 1000, dt: float = 0.04, force: float = 30.0) -> None:
+        self.name = "cartpole"
+        self.episode_length = int(episode_length)
+        self.dt = float(dt)
+        self.force = float(force)
+
+    def __repr__(self) -> str:
+        return f"CartPole(episode_length={self.episode_length})"
+
+    def _reset_physics(self, keys: jax.Array) -> tuple[jax.Array, jax.Array]:
+        draw = lambda k: jax.random.uniform(k, (4,), jnp.float32, -0.05, 0.05)  # noqa: E731
+        physics = jax.vmap(draw)(keys)
+        return physics, physics
+
+    def reset(self, key: jax.Array, num_envs: int) -> EnvState:
+        return reset_batch(self._reset_physics, key, num_envs)
+
+    def step(self, state: EnvState, action: jax.Array) -> EnvState:
+        gravity, m_cart, m_pole, half_length = 9.8, 1.0, 0.1, 0.5
+        total = m_cart + m_pole
+        x, theta, x_dot, theta_dot = jnp.moveaxis(state.physics, -1, 0)
+        f = self.force * jnp.clip(jnp.asarray(action, jnp.float32)[:, 0], -1.0, 1.0)
+        cos, sin = jnp.cos(theta), jnp.sin(theta)
+        temp = (f + m_pole * half_length * theta_dot**2 * sin) / total
+        theta_acc = (gravity * sin - cos * temp) / (
+            half_length * (4.0 / 3.0 - m_pole * cos**2 / total)
+        )
+        x_acc = temp - m_pole * half_length * theta_acc * cos / total
+        physics = jnp.stack(
+            [x + self.dt * x_dot, theta + self.dt * theta_dot,
+             x_dot + self.dt * x_acc, theta_dot + self.dt * theta_acc], axis=-1,
+        )  # fmt: skip
+        reward = jnp.ones(physics.shape[:1], jnp.float32)
+        terminated = (jnp.abs(physics[:, 1]) > 0.2) | (jnp.abs(physics[:, 0]) > 2.4)
+        return finish_step(
+            state,
+            physics=physics,
+            obs=physics,
+            reward=reward,
+            terminated=terminated,
+            finite=all_finite(physics),
+            reset_fn=self._reset_physics,
+            episode_length=self.episode_length,
+        )

@@ -92,6 +92,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 # gymnasium's v4 tasks (envs/gym_v4.py) at the scale of their Brax counterparts.
 PRESETS["InvertedPendulum-v4"] = PRESETS["inverted_pendulum"]
+# The pure-JAX cart-pole (the baselines' learning tests) at the smoke setting.
+PRESETS["cartpole"] = PRESETS["smoke"]
 PRESETS["Ant-v4"] = LOCOMOTION
 PRESETS["Humanoid-v4"] = PRESETS["humanoid"]
 PRESETS["Reacher-v4"] = {**PRESETS["reacher"], "episode_length": 50}  # gymnasium's TimeLimit

@@ -1,11 +1,14 @@
-"""Each baseline learns the CPU smoke task: `--preset smoke --algo A` on inverted_pendulum for
-3200 env steps, against the uniform random actions of its first chunk (before learning starts).
+"""Each baseline learns to balance a pole: `--env cartpole --algo A` (the pure-JAX cart-pole at
+the smoke scale: 8 envs, batch 64, 8 updates per step) for 3200 env steps, against the uniform
+random actions of its first chunk (before learning starts).
 
-An untrained Gaussian or deterministic actor's mode already scores ~58 here (its random init
-happens to hold the pole a while), so the reference is random actions, not the untrained eval.
-Measured on this CPU (seed 0, evals every 400 steps; the random actions' return 6.2):
-td3 (its overrides below) 42.0 ... 41.8, 56.2; dsac-t 5.0 ... 163.0, 141.0; sac-flow and dacer
-above 45 by 2400 steps."""
+The learner is what is tested; the pure-JAX task compiles in seconds where the MJX
+inverted_pendulum took ~50 s per run (FP-DRL's own learning test, tests/test_train.py, stays on
+the MJX task). An untrained Gaussian or deterministic actor's mode already holds the pole ~30-60
+steps (its random init), so the reference is random actions, not the untrained eval. Measured on
+this CPU (seed 0, evals every 400 steps; the random actions' return 7.2): td3 (its overrides
+below) 32.0 ... 67.5, 59.2; dsac-t 32.0 ... 55.8, 134.0; sac-flow 9.5 ... 115.0, 103.8; dacer
+3.2 ... 66.2, 66.2."""
 
 import dataclasses
 
@@ -18,23 +21,22 @@ from fpdrl_mjx.config import Config
 from fpdrl_mjx.presets import preset_for
 
 BASELINES = [a for a in ALGOS if a not in ("fpdrl", "sac")]
-# TD3 at the smoke preset's 500 random steps saturates its tanh actor within ~300 updates (eval
-# 2.0, the actor's gradient ~1e-3) and recovers only slowly; its paper starts after 25k random
-# steps. A longer warm-up and a slower actor keep it on the smoke task's budget.
+# TD3 after the smoke scale's 500 random steps saturates its tanh actor within ~300 updates (on
+# inverted_pendulum: eval 2.0, the actor's gradient ~1e-3) and recovers only slowly; its paper
+# starts after 25k random steps. A longer warm-up and a slower actor keep it on this budget.
 OVERRIDES = {"td3": {"learning_starts": 1000, "actor_lr": 1e-4}}
 pytestmark = pytest.mark.optimized  # training runs: their time is in running (conftest.py)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", BASELINES)
-def test_learns_inverted_pendulum(algo, tmp_path):
-    smoke = preset_for("inverted_pendulum", "smoke")
+def test_learns_cartpole(algo, tmp_path):
+    preset = preset_for("cartpole", None)
     cfg = dataclasses.replace(
         Config(),
-        **{**smoke, "total_steps": 3200, **defaults(algo), **OVERRIDES.get(algo, {})},
-        env="inverted_pendulum",
-        preset="smoke",
-        run_dir=str(tmp_path / "ip"),
+        **{**preset, "total_steps": 3200, **defaults(algo), **OVERRIDES.get(algo, {})},
+        env="cartpole",
+        run_dir=str(tmp_path / "cartpole"),
     )
     r = train.train(cfg, quiet=True)
     random_return = r.records[0]["train_return"]  # the first chunk: uniform random actions

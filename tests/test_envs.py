@@ -89,8 +89,9 @@ def test_names_lists_all_tasks():
     v4 |= {"Ant-v4", "Humanoid-v4"}  # gymnasium's
     dmc = {n for n in envs.names() if envs.family(n) == "playground"}  # envs/playground.py
     assert dmc == {f"dmc/{n}" for n in envs.DMC_NAMES} and len(dmc) == 25
-    assert set(envs.names()) == set(BRAX_TASKS) | {"multimodal", "point"} | v4 | dmc
-    assert len(envs.names()) == len(set(BRAX_TASKS) | {"multimodal", "point"} | v4 | dmc)
+    toys = {"multimodal", "point", "cartpole"}
+    assert set(envs.names()) == set(BRAX_TASKS) | toys | v4 | dmc
+    assert len(envs.names()) == len(set(BRAX_TASKS) | toys | v4 | dmc)
 
 
 def test_unknown_name_raises_with_valid_list():
@@ -126,7 +127,7 @@ def test_make_returns_vecenv_and_forwards_episode_length():
 # pytree / dtype stability
 
 
-@pytest.mark.parametrize("name", ["inverted_pendulum", "ant", "point", "multimodal"])
+@pytest.mark.parametrize("name", ["inverted_pendulum", "ant", "point", "cartpole", "multimodal"])
 def test_reset_and_step_trees_identical(name):
     env = envs.make(name)
     r, s = reset_step_specs(env)
@@ -300,6 +301,40 @@ def test_point_terminates_outside_radius():
         if fell[:2].all():
             break
     assert fell[:2].all() and not fell[2]  # the unforced point stays near the origin
+
+
+def test_cartpole_steps_as_gymnasiums_cartpole():
+    """CartPole's force -> state map against gymnasium's CartPole (Euler, the same equations) at
+    our dt and force, for actions +-1 (gymnasium's two discrete forces), over whole episodes; the
+    termination at |theta| > 0.2 rad or |x| > 2.4 m, and the next episode's start."""
+    gym_cartpole = pytest.importorskip("gymnasium.envs.classic_control.cartpole")
+    env = envs.make("cartpole")
+    assert (env.obs_size, env.action_size) == (4, 1)
+    ref = gym_cartpole.CartPoleEnv()
+    ref.tau, ref.force_mag = env.dt, env.force
+    ref.theta_threshold_radians, ref.x_threshold = 1e9, 1e9  # ours decides termination
+    step = jax.jit(env.step)
+    s = env.reset(jax.random.PRNGKey(0), 2)
+    assert np.all(np.abs(np.asarray(s.obs)) <= 0.05)
+    rng = np.random.default_rng(0)
+    ended = 0
+    for _ in range(200):
+        signs = rng.choice([-1.0, 1.0], size=2)
+        want = []
+        for i in range(2):
+            ref.state = np.asarray(s.obs[i], np.float64)[[0, 2, 1, 3]]  # gym: x, x', th, th'
+            x, x_dot, th, th_dot = ref.step(int(signs[i] > 0))[0]
+            want.append([x, th, x_dot, th_dot])
+        s = step(s, jnp.asarray(signs[:, None], jnp.float32))
+        want = np.array(want)
+        np.testing.assert_allclose(s.next_obs, want, rtol=1e-4, atol=1e-5)
+        fell = (np.abs(want[:, 1]) > 0.2) | (np.abs(want[:, 0]) > 2.4)
+        np.testing.assert_array_equal(s.terminated, fell)
+        np.testing.assert_array_equal(s.reward, 1.0)
+        for i in np.flatnonzero(fell):
+            assert np.all(np.abs(np.asarray(s.obs[i])) <= 0.05) and s.step_count[i] == 0
+        ended += int(fell.sum())
+    assert ended >= 4  # random pushes fell the pole within a few dozen steps, several times
 
 
 def test_point_truncates_and_scans():
