@@ -129,9 +129,10 @@ def _time_grid(flow_steps: int, dtype: Any) -> tuple[jax.Array, float]:
 def _unroll(flow_steps: int) -> int:
     """Scan unroll factor: fully unrolled for small K, a rolled loop beyond that.
 
-    Measured on XLA:CPU (B=256, d=6, K=4): the unrolled actor gradient ran ~1.5-2x faster than
-    the while loop, which blocks fusion across steps; for large K a rolled loop bounds the
-    program size and compile time.
+    A while loop blocks fusion across steps; for large K a rolled loop bounds the program size
+    and compile time. On XLA:CPU at K = 4 the two now run and compile within ~10% of each other
+    (the target sample and actor gradient at ant's and the smoke shapes, BENCHMARKS.md); on a
+    GPU the choice is unmeasured.
     """
     return flow_steps if flow_steps <= _MAX_UNROLL else 1
 
