@@ -34,7 +34,8 @@ case "${1:-1}" in
   17) # issues 25 and 24 in one call, where device time is short: block 13 at MINUTES (2.5)
       # each (VARIANTS: the two, or one of them; fpdrl_enc2: FP-DRL with the Gaussian actor's
       # whole MLP as the flow's state encoder, the known-critic probe's candidate; fpdrl_delay2:
-      # the actor every second update, the cart-pole's candidate for more updates/s), then the flow
+      # the actor every second update; fpdrl_actor_quarter: its gradient on a quarter of the batch:
+      # the cart-pole's candidates for more updates/s), then the flow
       # update's ms per piece (reference vs batched, hutchinson2) and kernels (FLOW_COST=0: not)
       MINUTES=${MINUTES:-2.5}
       for v in ${VARIANTS:-sac fpdrl}; do
@@ -42,6 +43,7 @@ case "${1:-1}" in
           sac) flags="--actor gaussian --critic mean --eval-every 8388608" ;;
           fpdrl_enc2) flags="--eval-every 524288 --flow-encoder-layers 2" ;;
           fpdrl_delay2) flags="--eval-every 524288 --policy-delay 2" ;;
+          fpdrl_actor_quarter) flags="--eval-every 524288 --actor-batch-size 2048" ;;
           *) flags="--eval-every 524288" ;;
         esac
         timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
