@@ -44,7 +44,9 @@ case "${1:-1}" in
           fpdrl_enc2) flags="--eval-every 524288 --flow-encoder-layers 2" ;;
           fpdrl_delay2) flags="--eval-every 524288 --policy-delay 2" ;;
           fpdrl_actor_quarter) flags="--eval-every 524288 --actor-batch-size 2048" ;;
-          *) flags="--eval-every 524288" ;;
+          fpdrl) flags="--eval-every 524288" ;;
+          *) echo "block 17: unknown variant $v (sac fpdrl fpdrl_enc2 fpdrl_delay2 fpdrl_actor_quarter)" >&2
+             continue ;;
         esac
         timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
           --num-envs 2048 --max-minutes "$MINUTES" --total-steps 400000000 --checkpoint-every 0 \
