@@ -25,21 +25,56 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 os.environ.setdefault("FPDRL_MJX_CACHE", SESSION_CACHE)
 # Most tests spend their time in XLA compiling small programs that then run for a fraction of a
 # second, so they compile with JAX's `jax_disable_most_optimizations` (LLVM at -O0, no expensive
-# passes: the same program, rounded differently in places; ~1.6x quicker to compile, 2-3x slower
-# to run). Tests whose time is in running (the learning runs; MJX physics stepped hundreds of
-# times) are marked `optimized` and compile as a user's run does. Set per test before its
-# fixtures (`pytest_runtest_setup`), in this process and, through the environment, in the run.py
-# processes a test starts.
+# passes: the same program, rounded differently in places) and with XLA:CPU's classic emitters
+# instead of its MLIR fusion emitters, whose code is slower to build and, at -O0, ~15x slower to
+# run (Hopper-v4's step: compile 17 s of CPU time against 24 s at -O0 alone and 32-40 s
+# optimised; 100 steps 0.44 s against 6.4 s and 0.28 s). Tests whose time is in running (the
+# learning runs) are marked `optimized` and compile as a user's run does; tests that compare two
+# programs bit for bit are marked `bitwise` and keep the fusion emitters (the classic ones round
+# two programs of the same maths differently where their fusions differ). Set per test before its
+# fixtures (`pytest_runtest_setup`): in this process through JAX's config and its compile
+# options, in the run.py processes a test starts through the environment.
 UNOPTIMIZED_ENV = "JAX_DISABLE_MOST_OPTIMIZATIONS"
+CLASSIC_EMITTERS_OPTION = ("xla_cpu_use_fusion_emitters", False)
+CLASSIC_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
+BASE_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
+_classic_emitters = False  # this test's programs use the classic emitters
 warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
+
+
+def _compile_options_follow_the_test() -> None:
+    """XLA reads XLA_FLAGS once per process, so this process's programs get the emitters' option
+    through JAX's compile options instead: wrap the function that builds them. XLA_FLAGS is read
+    here first, as it was given (a trivial compile), so the per-test value set for the run.py
+    processes never reaches this one."""
+    import jax
+    from jax._src import compiler
+
+    jax.jit(lambda x: x + 1)(0)
+    build = compiler.get_compile_options
+
+    def get_compile_options(*args, **kwargs):
+        options = build(*args, **kwargs)
+        if _classic_emitters:
+            options.env_option_overrides = [*options.env_option_overrides, CLASSIC_EMITTERS_OPTION]
+        return options
+
+    compiler.get_compile_options = get_compile_options
+
+
+_compile_options_follow_the_test()
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item):
     import jax
 
+    global _classic_emitters
     fast_compile = item.get_closest_marker("optimized") is None
+    _classic_emitters = fast_compile and item.get_closest_marker("bitwise") is None
     os.environ[UNOPTIMIZED_ENV] = "1" if fast_compile else "0"
+    flags = f"{BASE_XLA_FLAGS} {CLASSIC_EMITTERS_FLAG}" if _classic_emitters else BASE_XLA_FLAGS
+    os.environ["XLA_FLAGS"] = flags.strip()
     jax.config.update("jax_disable_most_optimizations", fast_compile)
 
 

@@ -350,6 +350,7 @@ def test_point_truncates_and_scans():
     np.testing.assert_array_equal(lengths[:, 1], [0, 0, 3, 0, 0, 3, 0])
 
 
+@pytest.mark.bitwise  # two programs, every leaf bit for bit
 @pytest.mark.parametrize("name", ["inverted_pendulum"])
 def test_fused_substeps_give_brax_pipeline_results(name):
     # Brax's conversions once per env step instead of after each of n_frames substeps: the same

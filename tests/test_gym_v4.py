@@ -16,18 +16,16 @@ gymnasium = pytest.importorskip("gymnasium")
 
 from envs import gym_v4  # noqa: E402
 
-pytestmark = pytest.mark.optimized  # MJX physics stepped hundreds of times (conftest.py)
-
 # name -> (steps, obs atol, obs rtol, reward atol, obs dim, cfrc_ext slice of the obs, its atol).
-# Measured on a CPU over these steps, the worst gaps of obs (the cfrc_ext part apart) / cfrc_ext /
-# reward: pendulum 2.8e-7 / - / 0; cheetah 2.5e-4 / - / 6.8e-6; hopper 3.8e-6 / - / 1.3e-5;
-# walker 5.2e-5 / - / 2.9e-6; reacher 4.1e-6 / - / 8.7e-8; humanoid (MJX's Newton solver against
-# gymnasium's PGS; 3 episodes end in these steps) 4.6e-5 / 0.15 (of forces up to ~1e3) / 2.0e-5.
-# Ant as gymnasium ships it (RK4, pyramidal friction cones): 1.1 / 2.0 / 0.13, with half the
-# steps above 1e-3: MuJoCo's C code and MJX orient the contact frame's tangents differently (C
-# along the capsule, MJX along the plane's axes), and a pyramidal cone is not symmetric about the
-# normal, so sliding contacts get other friction forces. That part of the physics MJX does not
-# match; its bounds here are the measured ones (2.0: the whole range of the clipped forces), and
+# Measured on a CPU (optimised build) over these steps, the worst gaps of obs (the cfrc_ext part
+# apart) / cfrc_ext / reward: pendulum 2.8e-7 / - / 0; cheetah 2.5e-4 / - / 6.8e-6; hopper 3.8e-6 /
+# - / 1.3e-5; walker 5.2e-5 / - / 2.9e-6; reacher 4.1e-6 / - / 8.7e-8; humanoid (MJX's Newton solver
+# against gymnasium's PGS; 3 episodes end in these steps) 4.6e-5 / 0.15 (of forces up to ~1e3) /
+# 2.0e-5. Ant as gymnasium ships it (RK4, pyramidal friction cones): 1.1 / 2.0 / 0.13, with half the
+# steps above 1e-3: MuJoCo's C code and MJX orient the contact frame's tangents differently (C along
+# the capsule, MJX along the plane's axes), and a pyramidal cone is not symmetric about the normal,
+# so sliding contacts get other friction forces. That part of the physics MJX does not match; its
+# bounds here are the measured ones (2.0: the whole range of the clipped forces), and
 # test_ant_definitions_exact checks the definitions where the physics does agree.
 CASES = {
     "InvertedPendulum-v4": (300, 1e-5, 1e-5, 0.0, 4, None, 0.0),

@@ -84,6 +84,7 @@ def test_physics_choice_and_refusals(monkeypatch):
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.bitwise  # Playground's own programs, bit for bit
 def test_matches_playground_with_auto_reset_and_truncation(task):
     """STEPS steps of random actions: every next_obs and reward is Playground's own (bitwise),
     each env truncates at EPISODE steps, and its next episode starts from Playground's reset at
@@ -122,6 +123,7 @@ def test_matches_playground_with_auto_reset_and_truncation(task):
         ret[:] = 0.0
 
 
+@pytest.mark.bitwise  # Playground's own programs, bit for bit
 def test_reset_draws_playgrounds_initial_states():
     """Our compiled reset: episode 0 of each env drawn by Playground's reset at its key, every
     leaf of the state as Task.start builds it (cartpole: the cheapest reset)."""
