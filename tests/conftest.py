@@ -51,7 +51,9 @@ def _compile_options_follow_the_test() -> None:
     from jax._src import compiler
 
     jax.jit(lambda x: x + 1)(0)
-    build = compiler.get_compile_options
+    build = getattr(compiler, "get_compile_options", None)
+    if build is None or not hasattr(build(1, 1), "env_option_overrides"):
+        return  # another JAX: the tests compile with the fusion emitters (slower, same checks)
 
     def get_compile_options(*args, **kwargs):
         options = build(*args, **kwargs)
