@@ -36,7 +36,7 @@ os.environ.setdefault("FPDRL_MJX_CACHE", SESSION_CACHE)
 # options, in the run.py processes a test starts through the environment.
 UNOPTIMIZED_ENV = "JAX_DISABLE_MOST_OPTIMIZATIONS"
 CLASSIC_EMITTERS_OPTION = ("xla_cpu_use_fusion_emitters", False)
-CLASSIC_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
+CLASSIC_EMITTERS_FLAG = "--{}={}".format(*CLASSIC_EMITTERS_OPTION).lower()  # the same, as a flag
 BASE_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
 _classic_emitters = False  # this test's programs use the classic emitters
 warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
