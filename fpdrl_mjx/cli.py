@@ -73,6 +73,13 @@ def parse(argv: list[str]):
     )
     args = tyro.cli(Args, default=Args(base, RunControl()), args=argv, description=desc)
     cfg, control = args.config, args.control
+    rows = None if saved is not None else given.get("actor_batch_size")
+    if rows is not None and cfg.actor_batch_size == rows and cfg.batch_size % rows:
+        raise ConfigError(
+            f"--batch-size {cfg.batch_size}: the {known.preset or known.env} preset trains the "
+            f"actor on {rows} rows of each batch (--actor-batch-size), which must divide it; "
+            "give --actor-batch-size too (equal to --batch-size: the whole batch)"
+        )
     if saved is not None:
         for f in FIXED_ON_RESTORE:
             if getattr(cfg, f) != getattr(saved, f):

@@ -19,7 +19,9 @@ LOCOMOTION: dict[str, Any] = dict(
 PRESETS: dict[str, dict[str, Any]] = {
     # ant (d = 8): the paper's trace (`auto`: Hutchinson above d = 6) collapsed where
     # hutchinson2 (same cost) kept learning (docs/logprob.md); `--trace auto` gives the paper's.
-    "ant": {**LOCOMOTION, "trace": "hutchinson2"},
+    # The actor's gradient (and the temperature's) on a quarter of the batch: the flow's update
+    # is its cost, and this ran 1.9x its updates/s with as much learnt per update (BENCHMARKS.md).
+    "ant": {**LOCOMOTION, "trace": "hutchinson2", "actor_batch_size": 2048},
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,
     "walker2d": LOCOMOTION,
@@ -111,6 +113,7 @@ PAPER: dict[str, Any] = dict(
     init_alpha=1.0,
     target_entropy=None,  # -|A|
     policy_delay=1,
+    actor_batch_size=None,  # the whole batch
     critic_hidden=(256, 256, 256),
     critic_layer_norm=False,
     num_quantiles=32,

@@ -281,6 +281,15 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
         ant.total_steps,
     )
     assert cli.parse(["--env", "humanoid", "--preset", "paper"])[0].reward_scale == 1.0
+    assert (ant.actor_batch_size, paper.actor_batch_size) == (2048, None)
+
+
+def test_ant_presets_actor_rows_must_divide_a_batch_given_on_the_command_line():
+    assert cli.parse(["--env", "ant", "--batch-size", "4096"])[0].actor_batch_size == 2048
+    with pytest.raises(ConfigError, match="ant preset trains the actor on 2048 rows"):
+        cli.parse(["--env", "ant", "--batch-size", "1024"])
+    both = ["--env", "ant", "--batch-size", "1024", "--actor-batch-size", "1024"]
+    assert cli.parse(both)[0].actor_batch_size == 1024
 
 
 def test_a_task_keeps_its_episode_length_under_another_preset():

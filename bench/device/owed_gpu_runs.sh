@@ -5,17 +5,6 @@
 set -u
 source bench/device/gpu_prelude.sh
 case "${1:-1}" in
-  13) # issue 25, first: is ant's gap the flow or the regime? our SAC mode and FP-DRL, the same
-      # ant preset, MINUTES each (compile included), one after the other; metrics under $OUT
-      for v in sac fpdrl; do
-        flags=$([ "$v" = sac ] && echo "--actor gaussian --critic mean --eval-every 8388608" \
-          || echo "--eval-every 524288")
-        # (the run dir is under $OUT, so a call cut short still returns the metrics written)
-        timeout $((60 * ${MINUTES:-4} + 30)) python run.py --env ant --num-envs 2048 \
-          --max-minutes "${MINUTES:-4}" --total-steps 400000000 --checkpoint-every 0 \
-          --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -6
-        rm -rf "$OUT"/diag_$v/checkpoints
-      done ;;
   14) # issue 24: the flow's update at batch 8192 on ant, the per-sample reference against the
       # batched path (ms per piece, TF32 as a variant), then its kernels; then the whole loop with
       # the regime levers against Brax SAC
@@ -31,30 +20,47 @@ case "${1:-1}" in
       timeout 590 python -m bench.throughput --env ant --num-envs "${ENVS:-512}" --chunks 2 \
         --variants sac sac_x4 sac_x8 fpdrl fpdrl_x4 fpdrl_x8 --out "$OUT"/sweep_"${ENVS:-512}".json \
         2>&1 | grep -v -iE "warn|warp" | tail -10 ;;
-  17) # issues 25 and 24 in one call, where device time is short: block 13 at MINUTES (2.5)
-      # each (VARIANTS: the two, or one of them; fpdrl_enc2: FP-DRL with the Gaussian actor's
-      # whole MLP as the flow's state encoder, the known-critic probe's candidate; fpdrl_delay2:
-      # the actor every second update; fpdrl_actor_quarter: its gradient on a quarter of the batch:
-      # the cart-pole's candidates for more updates/s), then the flow
-      # update's ms per piece (reference vs batched, hutchinson2) and kernels (FLOW_COST=0: not)
+  17) # issues 25 and 24 in one call: our SAC mode and FP-DRL on ant, MINUTES (2.5) each,
+      # compile included, one after another (VARIANTS: any of those below), then the flow
+      # update's ms per piece (reference vs batched, hutchinson2) and kernels (FLOW_COST=0: not).
+      # The preset trains the actor on a quarter of the batch; *_full: on the whole batch (as
+      # before 2026-12-21); fpdrl_delay2: the actor every second update; fpdrl_logdet: the
+      # sampler's exact density (does it stop the folds, and at what cost in updates/s?);
+      # fpdrl_upd2: 2 updates per vectorised step; fpdrl_enc2: a 2 x 256 state encoder. Each run
+      # dir comes back as $OUT/diag_<variant>.tgz (a call returns at most 8 files).
       MINUTES=${MINUTES:-2.5}
       for v in ${VARIANTS:-sac fpdrl}; do
         case $v in
           sac) flags="--actor gaussian --critic mean --eval-every 8388608" ;;
-          fpdrl_enc2) flags="--eval-every 524288 --flow-encoder-layers 2" ;;
-          fpdrl_delay2) flags="--eval-every 524288 --policy-delay 2" ;;
-          fpdrl_actor_quarter) flags="--eval-every 524288 --actor-batch-size 2048" ;;
+          sac_full) flags="--actor gaussian --critic mean --eval-every 8388608 --actor-batch-size 8192" ;;
           fpdrl) flags="--eval-every 524288" ;;
-          *) echo "block 17: unknown variant $v (sac fpdrl fpdrl_enc2 fpdrl_delay2 fpdrl_actor_quarter)" >&2
+          fpdrl_full) flags="--eval-every 524288 --actor-batch-size 8192" ;;
+          fpdrl_delay2) flags="--eval-every 524288 --policy-delay 2" ;;
+          fpdrl_logdet) flags="--eval-every 524288 --trace logdet" ;;
+          fpdrl_upd2) flags="--eval-every 1048576 --updates-per-step 2" ;;
+          fpdrl_enc2) flags="--eval-every 524288 --flow-encoder-layers 2" ;;
+          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_logdet fpdrl_upd2 fpdrl_enc2)" >&2
              continue ;;
         esac
         timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
           --num-envs 2048 --max-minutes "$MINUTES" --total-steps 400000000 --checkpoint-every 0 \
           --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
         rm -rf "$OUT"/diag_$v/checkpoints
+        (cd "$OUT" && tar czf diag_$v.tgz diag_$v && rm -rf diag_$v)
       done
       [ "${FLOW_COST:-1}" = 0 ] || timeout 150 python -m bench.flow_cost --time --kernels --no-account --batch 8192 \
         --traces hutchinson2 --out "$OUT"/flow_cost.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
+  23) # issue 25's goal: the default ant command, one seed (SEED) a call with the card to itself,
+      # MINUTES (9: the longest a call allows) with the compile included; three calls (SEED=0, 1,
+      # 2), then Brax PPO on the same card for as long (block 4: TRAINERS=brax_ppo MINUTES=9);
+      # join with python -m fpdrl_mjx.report $OUT/goal_* --at-minutes 5 9
+      d="$OUT"/goal_seed${SEED:-0}
+      timeout $(python3 -c "print(int(60 * ${MINUTES:-9} + 25))") python run.py --env ant \
+        --num-envs 2048 --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
+        --total-steps 400000000 --eval-every 524288 --checkpoint-every 0 --no-checkpoint-buffer \
+        --run-dir "$d" 2>&1 | grep -v -iE "warn|warp" | tail -4
+      rm -rf "$d"/checkpoints
+      (cd "$OUT" && tar czf goal_seed${SEED:-0}.tgz goal_seed${SEED:-0} && rm -rf goal_seed${SEED:-0}) ;;
   18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
       # Playground's dmc/CheetahRun (ENVS_V4: any tasks), MINUTES each, their presets (the
       # locomotion scale); the run dirs are $OUT/task_<name, / as ->
