@@ -53,17 +53,18 @@ case "${1:-1}" in
       done
       [ "${FLOW_COST:-1}" = 0 ] || timeout 150 python -m bench.flow_cost --time --kernels --no-account --batch 8192 \
         --traces hutchinson2 --out "$OUT"/flow_cost.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
-  23) # issue 25's goal: the default ant command, one seed (SEED) a call with the card to itself,
-      # MINUTES (9: the longest a call allows) with the compile included; three calls (SEED=0, 1,
-      # 2), then Brax PPO on the same card for as long (block 4: TRAINERS=brax_ppo MINUTES=9);
-      # join with python -m fpdrl_mjx.report $OUT/goal_* --at-minutes 5 9
-      d="$OUT"/goal_seed${SEED:-0}
-      timeout $(python3 -c "print(int(60 * ${MINUTES:-9} + 25))") python run.py --env ant \
-        --num-envs 2048 --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
+  23) # issue 25's goal: the default command on ENV (ant; humanoid next), one seed (SEED) a call
+      # with the card to itself, MINUTES (9: the longest a call allows) with the compile
+      # included; three calls (SEED=0, 1, 2), then Brax PPO on the same card for as long (block
+      # 4: TRAINERS=brax_ppo MINUTES=9); FLAGS: more flags (humanoid: "--actor-batch-size 2048",
+      # ant's lever, unmeasured there); join with python -m fpdrl_mjx.report $OUT/goal_* --at-minutes 5 9
+      name=goal_${ENV:-ant}_seed${SEED:-0}
+      timeout $(python3 -c "print(int(60 * ${MINUTES:-9} + 25))") python run.py --env "${ENV:-ant}" \
+        --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
         --total-steps 400000000 --eval-every 524288 --checkpoint-every 0 --no-checkpoint-buffer \
-        --run-dir "$d" 2>&1 | grep -v -iE "warn|warp" | tail -4
-      rm -rf "$d"/checkpoints
-      (cd "$OUT" && tar czf goal_seed${SEED:-0}.tgz goal_seed${SEED:-0} && rm -rf goal_seed${SEED:-0}) ;;
+        --run-dir "$OUT"/$name ${FLAGS:-} 2>&1 | grep -v -iE "warn|warp" | tail -4
+      rm -rf "$OUT"/$name/checkpoints
+      (cd "$OUT" && tar czf $name.tgz $name && rm -rf $name) ;;
   18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
       # Playground's dmc/CheetahRun (ENVS_V4: any tasks), MINUTES each, their presets (the
       # locomotion scale); the run dirs are $OUT/task_<name, / as ->
