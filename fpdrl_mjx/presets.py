@@ -20,7 +20,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # ant (d = 8): the paper's trace (`auto`: Hutchinson above d = 6) collapsed where
     # hutchinson2 (same cost) kept learning (docs/logprob.md); `--trace auto` gives the paper's.
     # The actor's gradient (and the temperature's) on a quarter of the batch: the flow's update
-    # is its cost, and this ran 1.9x its updates/s with as much learnt per update (BENCHMARKS.md).
+    # is its cost, and this ran 1.9x its updates/s, learning about as much per update (one seed,
+    # BENCHMARKS.md).
     "ant": {**LOCOMOTION, "trace": "hutchinson2", "actor_batch_size": 2048},
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,
