@@ -2,7 +2,8 @@
 
 Usage: ``python -m fpdrl_mjx.plot RUN_DIR [RUN_DIR ...] -o curves.png [--label-by KEY]``
 
-Runs are grouped by a label taken from each run's config.json; groups with several runs
+Runs are grouped by a label taken from each run's config.json (runs of one label that differ
+in a setting, not just their seed, are groups of their own); groups with several runs
 (seeds) are drawn as the mean with a shaded min..max band. A metrics.jsonl whose records carry
 a "seed" key (a multi-seed run in one process) counts as one run per seed.
 """
@@ -27,7 +28,7 @@ from matplotlib.figure import Figure
 
 from fpdrl_mjx import rundir, sweep
 from fpdrl_mjx.metrics import METRICS_JSONL, read_metrics
-from fpdrl_mjx.report import ablated_settings
+from fpdrl_mjx.names import ablated_settings, distinguishing_settings
 
 # Above this many distinct x values a group is resampled onto a uniform grid of this size.
 _MAX_GRID = 1000
@@ -91,16 +92,21 @@ def _monotonic_wall(wall: np.ndarray) -> np.ndarray:
     return out
 
 
-def load_run(run_dir: Path, label_key: str | None = None) -> list[Curve]:
-    """Curves of one run dir: one per member (variant x seed) in its metrics.jsonl (usually
-    one); a --sweep run's variants are groups of their own ('LABEL gamma=0.97')."""
+def _run_dir(run_dir: Path) -> Path:
     run_dir = Path(run_dir)
-    if run_dir.is_file() and run_dir.name == METRICS_JSONL:
-        run_dir = run_dir.parent
+    return run_dir.parent if run_dir.is_file() and run_dir.name == METRICS_JSONL else run_dir
+
+
+def load_run(run_dir: Path, label_key: str | None = None, label: str | None = None) -> list[Curve]:
+    """Curves of one run dir: one per member (variant x seed) in its metrics.jsonl (usually
+    one); a --sweep run's variants are groups of their own ('LABEL gamma=0.97'). `label`: the
+    group's label (else `run_label`'s)."""
+    run_dir = _run_dir(run_dir)
     metrics = run_dir / METRICS_JSONL
     if not metrics.is_file():
         raise PlotError(f"{run_dir}: no {METRICS_JSONL}")
-    label = run_label(read_config(run_dir), run_dir.name, label_key)
+    if label is None:
+        label = run_label(read_config(run_dir), run_dir.name, label_key)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a torn last line is expected after a kill
@@ -136,10 +142,19 @@ def load_run(run_dir: Path, label_key: str | None = None) -> list[Curve]:
 
 
 def load_curves(run_dirs: Sequence[Path], label_key: str | None = None) -> dict[str, list[Curve]]:
-    """Curves of all run dirs grouped by label, in order of first appearance."""
+    """Curves of all run dirs grouped by label, in order of first appearance. Without
+    `label_key`, runs of one label that differ in a setting (not their seed or how they were
+    run) are groups of their own, the label followed by those settings."""
+    dirs = [_run_dir(d) for d in run_dirs]
+    labels: list[str | None] = [None] * len(dirs)
+    if label_key is None:
+        configs = [read_config(d) for d in dirs]
+        bases = [run_label(c, d.name) for c, d in zip(configs, dirs, strict=True)]
+        extras = distinguishing_settings(configs, bases)
+        labels = [" ".join([b, *e]) for b, e in zip(bases, extras, strict=True)]
     groups: dict[str, list[Curve]] = {}
-    for run_dir in run_dirs:
-        for curve in load_run(run_dir, label_key):
+    for run_dir, label in zip(dirs, labels, strict=True):
+        for curve in load_run(run_dir, label_key, label):
             groups.setdefault(curve.label, []).append(curve)
     return groups
 

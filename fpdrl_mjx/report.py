@@ -15,7 +15,10 @@ Each RUN_DIR holds ``config.json`` (env, actor, critic, seed, total_steps) and
 ``metrics.jsonl``. Runs are grouped by env (rows) and algorithm (columns): the baselines by
 their ``algo`` (TD3, DSAC-T, SAC-Flow, DACER); the fpdrl/sac runs by their networks,
 flow+quantile is "FP-DRL", gaussian+mean is "SAC", any other pair (an ablation) is written
-"ACTOR+CRITIC". Columns come in the paper's Table 1 order. A metrics.jsonl
+"ACTOR+CRITIC". Runs of one algorithm whose configs differ in a setting of what is learnt (not
+the seed, the step count, the intervals: ``RUN_CONTROL``) are variants, each a column of its
+own named by those settings, e.g. "FP-DRL (policy_delay=2)"; only runs that differ in no such
+setting are pooled as seeds. Columns come in the paper's Table 1 order. A metrics.jsonl
 whose records carry a "seed" key (several seeds trained in one process) counts as one run per
 seed. The std is the sample standard deviation (ddof=1); a cell of one seed shows the mean only.
 
@@ -40,17 +43,11 @@ from pathlib import Path
 from typing import Any
 
 from fpdrl_mjx import sweep
-from fpdrl_mjx.config import Config
 from fpdrl_mjx.metrics import METRICS_JSONL, read_metrics
+from fpdrl_mjx.names import ORDER, distinguishing_settings, named, variant_name
 from fpdrl_mjx.rundir import CONFIG_JSON, RunDirError, read_config
 
 LAST_FRACTION = 0.1  # the window: evals at env_steps >= (1 - LAST_FRACTION) * max env_steps
-ALGORITHMS = {("flow", "quantile"): "FP-DRL", ("gaussian", "mean"): "SAC"}
-# --algo baselines by name (fpdrl and sac are named by their networks: their ablations differ)
-BASELINES = {"td3": "TD3", "dsac-t": "DSAC-T", "sac-flow": "SAC-Flow", "dacer": "DACER"}
-# the paper's Table 1 columns first, then the others alphabetically
-ORDER = ("FP-DRL", "DSAC-T", "SAC", "TD3", "SAC-Flow", "DACER")
-
 # env -> algorithm -> the per-seed metric values, in the order the runs were given
 Results = dict[str, dict[str, list[float]]]
 
@@ -61,36 +58,6 @@ class ReportError(Exception):
 
 class NoEvalError(ValueError):
     """A run has no finite eval_return within its last 10% of env steps."""
-
-
-def algorithm_name(actor: str, critic: str, algo: str = "fpdrl") -> str:
-    """A baseline's name for --algo td3/dsac-t/sac-flow/dacer; else 'FP-DRL' for flow+quantile,
-    'SAC' for gaussian+mean, 'ACTOR+CRITIC' for another pair."""
-    if algo in BASELINES:
-        return BASELINES[algo]
-    return ALGORITHMS.get((actor, critic), f"{actor}+{critic}")
-
-
-def variant_name(config: dict[str, Any]) -> str:
-    """The algorithm name plus the ablated settings that differ from the defaults:
-    'FP-DRL (N=16)', 'FP-DRL (K=7)', so that ablation runs are not pooled together."""
-    name = algorithm_name(config["actor"], config["critic"], config.get("algo", "fpdrl"))
-    extra = ablated_settings(config)
-    return f"{name} ({', '.join(extra)})" if extra else name
-
-
-def ablated_settings(config: dict[str, Any]) -> list[str]:
-    """['N=16', 'K=7', ...]: the ablated settings of a saved config that differ from the
-    defaults (quantiles for a quantile critic, flow steps for a flow actor); used as labels."""
-    out = []
-    if config.get("algo", "fpdrl") in BASELINES:  # their networks are their own
-        return out
-    n, k = config.get("num_quantiles"), config.get("flow_steps")
-    if config.get("critic") == "quantile" and n not in (None, Config.num_quantiles):
-        out.append(f"N={n}")
-    if config.get("actor") == "flow" and k not in (None, Config.flow_steps):
-        out.append(f"K={k}")
-    return out
 
 
 def _finite(value: Any) -> float | None:
@@ -178,8 +145,15 @@ def collect(run_dirs: Sequence[Path | str], minutes: float | None = None) -> Res
     warning on stderr. Envs and algorithms appear in the order first met.
     """
     results: Results = {}
-    for run_dir in map(Path, run_dirs):
-        config, records = _read_run(run_dir)
+    runs = [(Path(d), *_read_run(Path(d))) for d in run_dirs]
+    configs = [config for _, config, _ in runs]
+    bases = [variant_name(c) for c in configs]
+    # runs of one algorithm on one env that differ in a setting are variants, not seeds
+    extras = distinguishing_settings(
+        configs, [(str(c["env"]), b) for c, b in zip(configs, bases, strict=True)]
+    )
+    names = [named(b, e) for b, e in zip(bases, extras, strict=True)]
+    for i, (run_dir, config, records) in enumerate(runs):
         env = str(config["env"])
         by_member: dict[tuple[str, Any], list[dict[str, Any]]] = {}
         for rec in records:
@@ -191,7 +165,7 @@ def collect(run_dirs: Sequence[Path | str], minutes: float | None = None) -> Res
         multi = any("seed" in rec for rec in records)
         total = _finite(config.get("total_steps"))
         for (label, seed), recs in by_member.items():
-            algo = variant_name(config) + (f" {label}" if label else "")
+            algo = names[i] + (f" {label}" if label else "")
             name = (
                 f"{run_dir}[{label + ' ' if label else ''}seed={seed}]" if multi else str(run_dir)
             )

@@ -73,6 +73,18 @@ def test_grouping_by_default_label(runs: list[Path]) -> None:
     np.testing.assert_allclose(curve.wall_min, [1.0, 2.0, 3.0])
 
 
+def test_runs_that_differ_in_a_setting_are_groups_of_their_own(tmp_path: Path) -> None:
+    cfg = {"env": "ant", "actor": "flow", "critic": "quantile", "policy_delay": 1}
+    dirs = [_write_run(tmp_path / f"s{s}", {**cfg, "seed": s, "eval_every": 10 * s}, _records(s))
+            for s in range(2)]  # fmt: skip
+    dirs.append(_write_run(tmp_path / "d2", {**cfg, "seed": 0, "policy_delay": 2}, _records(0)))
+    groups = load_curves(dirs)
+    assert {k: len(v) for k, v in groups.items()} == {
+        "ant flow+quantile": 2,
+        "ant flow+quantile policy_delay=2": 1,
+    }
+
+
 def test_label_by_key_and_dir_name_fallback(runs: list[Path], tmp_path: Path) -> None:
     assert list(load_curves(runs, label_key="seed")) == ["0", "1", "2"]
     bare = _write_run(tmp_path / "bare", {}, _records(0), with_config=False)

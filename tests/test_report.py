@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from fpdrl_mjx import report
+from fpdrl_mjx import names, report
 
 EARLY_HIGH = 1e4  # an eval far above the rest at 10% of training: must never count
 
@@ -24,10 +24,12 @@ def write_run(
     seed: int,
     records: list[dict[str, Any]],
     total_steps: int = 1000,
+    **settings: Any,
 ) -> Path:
     run = root / name
     run.mkdir()
     config = dict(env=env, actor=actor, critic=critic, seed=seed, total_steps=total_steps)
+    config.update(settings)
     (run / "config.json").write_text(json.dumps(config))
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     return run
@@ -96,15 +98,15 @@ def test_paper_metric_window_is_relative_to_the_largest_logged_step() -> None:
 
 
 def test_algorithm_names() -> None:
-    assert report.algorithm_name("flow", "quantile") == "FP-DRL"
-    assert report.algorithm_name("gaussian", "mean") == "SAC"
-    assert report.algorithm_name("flow", "mean") == "flow+mean"
-    assert report.algorithm_name("gaussian", "quantile") == "gaussian+quantile"
+    assert names.algorithm_name("flow", "quantile") == "FP-DRL"
+    assert names.algorithm_name("gaussian", "mean") == "SAC"
+    assert names.algorithm_name("flow", "mean") == "flow+mean"
+    assert names.algorithm_name("gaussian", "quantile") == "gaussian+quantile"
     # the baselines by their --algo, whatever their networks are called
-    assert report.algorithm_name("deterministic", "mean", "td3") == "TD3"
-    assert report.algorithm_name("sacflow", "mean", "sac-flow") == "SAC-Flow"
-    assert report.algorithm_name("gaussian", "mean", "sac") == "SAC"
-    assert report.variant_name({"actor": "gaussian", "critic": "dsac", "algo": "dsac-t",
+    assert names.algorithm_name("deterministic", "mean", "td3") == "TD3"
+    assert names.algorithm_name("sacflow", "mean", "sac-flow") == "SAC-Flow"
+    assert names.algorithm_name("gaussian", "mean", "sac") == "SAC"
+    assert names.variant_name({"actor": "gaussian", "critic": "dsac", "algo": "dsac-t",
                                 "num_quantiles": 16}) == "DSAC-T"  # fmt: skip
 
 
@@ -122,6 +124,29 @@ def test_collect_groups_by_env_and_algorithm(runs: list[Path]) -> None:
     }
     mean, std = report.mean_std(results["hopper"]["SAC"])
     assert mean == 8.0 and std == pytest.approx(math.sqrt(8.0))
+
+
+def test_runs_that_differ_in_a_setting_are_variants_not_seeds(tmp_path: Path) -> None:
+    # seeds 0 and 1 of the default, a policy delay, and two traces (neither the default):
+    # only the first two are seeds of one variant; intervals and step counts do not count
+    fp = dict(env="ant", actor="flow", critic="quantile", records=curve(1, 2))
+    dirs = [
+        write_run(tmp_path, "a", seed=0, policy_delay=1, trace="auto", eval_every=100, **fp),
+        write_run(tmp_path, "b", seed=1, policy_delay=1, trace="auto", total_steps=900, **fp),
+        write_run(tmp_path, "c", seed=0, policy_delay=2, trace="auto", **fp),
+        write_run(tmp_path, "d", seed=0, policy_delay=1, trace="hutchinson2", **fp),
+        write_run(tmp_path, "e", seed=0, policy_delay=1, trace="hutchinson2", flow_steps=7, **fp),
+    ]
+    assert report.collect(dirs) == {
+        "ant": {
+            "FP-DRL": [2.0, 2.0],
+            "FP-DRL (policy_delay=2)": [2.0],
+            "FP-DRL (trace=hutchinson2)": [2.0],
+            "FP-DRL (K=7)": [2.0],
+        }
+    }
+    two = [write_run(tmp_path, t, seed=0, trace=t, **fp) for t in ("exact", "logdet")]
+    assert set(report.collect(two)["ant"]) == {"FP-DRL (trace=exact)", "FP-DRL (trace=logdet)"}
 
 
 def test_markdown_table_exact(runs: list[Path]) -> None:
