@@ -146,6 +146,10 @@ class Config:
     less ||dt J||_F^2 / 2 from the same probes: the second-order term, which stops the actor
     buying entropy with expansions), exact log-det of each Euler step, or auto (the paper's:
     exact up to --auto-exact-max-dim action dims, Hutchinson above)."""
+    actor_log_prob: Literal["trace", "exact"] = "trace"
+    """log pi of the actor's and the temperature's losses (a flow actor): trace (--trace's) or
+    exact (the sampler's own density, as --trace logdet, on the actor's rows only; the critic's
+    target keeps --trace's): the exact density where the actor could game the estimate."""
     hutchinson_probes: int = 1
     """Rademacher probes per Euler step for the Hutchinson traces (hutchinson, hutchinson2)."""
     auto_exact_max_dim: int = 6

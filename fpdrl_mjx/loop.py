@@ -120,6 +120,7 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         all_reduce=total,
         batch_keys=batch_keys,
         actor_stride=cfg.batch_size // (cfg.actor_batch_size or cfg.batch_size),
+        exact_policy_log_prob=cfg.actor_log_prob == "exact",
     )
     actor = learner.actor
 

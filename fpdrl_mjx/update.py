@@ -91,7 +91,9 @@ class Learner:
     per-row keys of the global batch. `policy_delay` is the static delay when it is not swept
     (1: the actor steps every update, no branch), None to read `Hyper.policy_delay`.
     `actor_stride` > 1: the actor and temperature step on every `actor_stride`-th row of the
-    batch (--actor-batch-size; rows spread over all of it, so over every env's stratum)."""
+    batch (--actor-batch-size; rows spread over all of it, so over every env's stratum).
+    `exact_policy_log_prob`: the actor's and temperature's losses take the sampler's exact
+    density (`Actor.sample_exact`), the critic's target the actor's own `sample`."""
 
     algo: Any  # fpdrl_mjx.algos.Algorithm: its critic and policy steps
     actor: Actor
@@ -102,6 +104,7 @@ class Learner:
     all_reduce: Callable[[Any], Any]
     batch_keys: Callable[[jax.Array], jax.Array]
     actor_stride: int = 1
+    exact_policy_log_prob: bool = False
 
 
 def init_learner(

@@ -55,6 +55,10 @@ def validate(
     need(cfg.sacflow_velocity in SACFLOW_VELOCITIES, "sacflow_velocity",
          "one of " + ", ".join(SACFLOW_VELOCITIES))  # fmt: skip
     need(cfg.trace in TRACES, "trace", "one of " + ", ".join(TRACES))
+    need(cfg.actor_log_prob in ("trace", "exact"), "actor_log_prob", "trace or exact")
+    need(cfg.actor_log_prob == "trace" or (cfg.actor == "flow" and cfg.algo in ("fpdrl", "sac")),
+         "actor_log_prob", "trace unless --actor flow (only the flow's "
+         "log-prob is an estimate)")  # fmt: skip
     need(cfg.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", "one of " + ", ".join(MATMUL_DTYPES))
     for f in ("num_envs", "total_steps", "episode_length", "buffer_size", "batch_size"):
         need(getattr(cfg, f) > 0, f, "an integer > 0")

@@ -51,6 +51,10 @@ FLAG_ERRORS = {
         "--flow-encoder-layers",
     ),
     "num-quantiles-0": (["--num-quantiles", "0"], "--num-quantiles"),
+    "exact-log-prob-without-a-flow": (
+        ["--actor", "gaussian", "--actor-log-prob", "exact"],
+        "--actor-log-prob",
+    ),
     "heads-not-dividing-d-model": (["--d-model", "16", "--num-heads", "3"], "--num-heads"),
     "restore-missing": (["--restore", "missing"], "--restore"),
     "eval-only-without-restore": (["--eval-only"], "--eval-only"),

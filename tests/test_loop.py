@@ -161,3 +161,18 @@ def test_evaluation_compiles_once_across_chunks(point_programs):
         returns, lengths = eval_fn(state.learner.actor, state.obs_norm, jax.random.PRNGKey(i))
         assert np.all(np.isfinite(np.asarray(returns))) and np.all(np.asarray(lengths) >= 1)
     assert eval_fn._cache_size() == 1
+
+
+def test_actor_log_prob_exact_reaches_the_update(monkeypatch):
+    seen = {}
+    real = loop.Learner
+
+    def spy(**kw):
+        seen.update(kw)
+        return real(**kw)
+
+    monkeypatch.setattr(loop, "Learner", spy)
+    for setting, want in (("trace", False), ("exact", True)):
+        cfg = tiny(trace="hutchinson2", actor_log_prob=setting)
+        loop.build(cfg, envs.make(cfg.env, episode_length=cfg.episode_length))
+        assert seen["exact_policy_log_prob"] is want

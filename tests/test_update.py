@@ -219,3 +219,47 @@ def test_policy_delay_and_gradient_clipping_take_effect():
     nu_c = np.asarray(optax.tree_utils.tree_get(c1.critic_opt, "nu")["w"])
     nu_f = np.asarray(optax.tree_utils.tree_get(free.critic_opt, "nu")["w"])
     assert nu_c.max() < nu_f.max() and nu_c.max() <= (1 - 0.999) * 1e-6 + 1e-12
+
+
+def test_exact_policy_log_prob_feeds_the_actor_and_temperature_but_not_the_target():
+    """--actor-log-prob exact: the actor's and temperature's losses take `sample_exact`'s
+    density, the critic's target `sample`'s (here an estimate off by a smooth term)."""
+    exact = linear_actor()
+
+    def estimate(p, obs, keys):
+        a, logp = exact.sample(p, obs, keys)
+        return a, logp + 0.7 * jnp.sum(a, -1)
+
+    gamed = exact._replace(sample=estimate, exact_log_prob=False)
+    soft = ALGOS["fpdrl"]
+    learner = lambda actor, flag: U.Learner(  # noqa: E731
+        algo=soft, actor=actor, critic=linear_critic(), distributional=True, max_grad_norm=None,
+        policy_delay=1, all_reduce=lambda x: x, batch_keys=lambda k: jax.random.split(k, B),
+        exact_policy_log_prob=flag,
+    )  # fmt: skip
+    rng = np.random.default_rng(1)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    obs, next_obs = f32(rng.normal(size=(B, S))), f32(rng.normal(size=(B, S)))
+    batch = Transition(obs=obs, action=f32(np.tanh(rng.normal(size=(B, D)))),
+                       reward=f32(rng.normal(size=B)), next_obs=next_obs,
+                       terminated=f32(np.zeros(B)), valid=f32(np.ones(B)))  # fmt: skip
+    h = U.make_hyper(H)
+    k1, k2 = jax.random.PRNGKey(1), jax.random.PRNGKey(2)
+    ls = U.init_learner(learner(exact, False), h, k1, k2, S, D)
+    key, count = jax.random.PRNGKey(4), jnp.float32(B)
+
+    def critic(actor, flag):
+        return soft.critic_step(learner(actor, flag), h, ls, obs, next_obs, batch, count, key)
+
+    def policy(actor, flag):
+        return soft.policy_step(learner(actor, flag), h, ls, obs, batch.valid, count, key)
+
+    same = lambda a, b: jax.tree.map(np.testing.assert_array_equal, a, b)  # noqa: E731
+    same(critic(gamed, True)[0].critic, critic(gamed, False)[0].critic)  # the target: `sample`
+    (p_flag, m_flag), (p_exact, m_exact) = policy(gamed, True), policy(exact, False)
+    same((p_flag.actor, p_flag.log_alpha), (p_exact.actor, p_exact.log_alpha))
+    assert (m_flag["entropy"], m_flag["alpha_loss"]) == (m_exact["entropy"], m_exact["alpha_loss"])
+    p_est, m_est = policy(gamed, False)  # without the flag the estimate drives both
+    assert float(m_est["entropy"]) != float(m_exact["entropy"])
+    assert float(m_est["alpha_loss"]) != float(m_exact["alpha_loss"])  # (Adam's first step: lr)
+    assert not np.allclose(critic(exact, False)[0].critic["w"], critic(gamed, False)[0].critic["w"])

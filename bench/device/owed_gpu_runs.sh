@@ -26,6 +26,8 @@ case "${1:-1}" in
       # The preset trains the actor on a quarter of the batch; *_full: on the whole batch (as
       # before 2026-12-21); fpdrl_delay2: the actor every second update; fpdrl_logdet: the
       # sampler's exact density (does it stop the folds, and at what cost in updates/s?);
+      # fpdrl_exact_actor: that density in the actor's and temperature's losses only (the
+      # critic's target keeps hutchinson2: logdet's cost on the actor's quarter batch alone);
       # fpdrl_upd2: 2 updates per vectorised step; fpdrl_k2: K = 2 Euler steps (half the flow's
       # work; fitted as well as K = 4 on the known-critic probe); fpdrl_enc2: a 2 x 256 state
       # encoder. Each run
@@ -39,10 +41,11 @@ case "${1:-1}" in
           fpdrl_full) flags="--eval-every 524288 --actor-batch-size 8192" ;;
           fpdrl_delay2) flags="--eval-every 524288 --policy-delay 2" ;;
           fpdrl_logdet) flags="--eval-every 524288 --trace logdet" ;;
+          fpdrl_exact_actor) flags="--eval-every 524288 --actor-log-prob exact" ;;
           fpdrl_upd2) flags="--eval-every 1048576 --updates-per-step 2" ;;
           fpdrl_k2) flags="--eval-every 524288 --flow-steps 2" ;;
           fpdrl_enc2) flags="--eval-every 524288 --flow-encoder-layers 2" ;;
-          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_logdet fpdrl_upd2 fpdrl_k2 fpdrl_enc2)" >&2
+          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_logdet fpdrl_exact_actor fpdrl_upd2 fpdrl_k2 fpdrl_enc2)" >&2
              continue ;;
         esac
         timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \

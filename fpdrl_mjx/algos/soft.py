@@ -57,9 +57,10 @@ def policy_step(
     temperature towards the target entropy."""
     alpha = jnp.exp(ls.log_alpha)
     keys = lr.batch_keys(key)[:: lr.actor_stride]  # of this device's rows of the actor batch
+    sample = lr.actor.sample_exact if lr.exact_policy_log_prob else lr.actor.sample
 
     def objective(params: Any) -> tuple[jax.Array, jax.Array]:
-        action, logp = lr.actor.sample(params, obs, keys)
+        action, logp = sample(params, obs, keys)
         out = lr.critic.apply(ls.critic, obs, action)
         return losses.actor_loss(
             out if q_of is None else q_of(out), logp, alpha, valid, count
