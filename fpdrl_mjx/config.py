@@ -20,6 +20,7 @@ ACTORS = ("flow", "gaussian", "deterministic", "sacflow", "diffusion")
 SACFLOW_VELOCITIES = ("transformer", "gru")
 CRITICS = ("quantile", "mean", "gaussian")
 TRACES = ("auto", "exact", "hutchinson", "hutchinson2", "logdet")
+ACTOR_LOG_PROBS = ("trace", "exact")
 MATMUL_DTYPES = ("float32", "bfloat16")
 
 

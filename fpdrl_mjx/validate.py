@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from fpdrl_mjx import sweep
 from fpdrl_mjx.config import (
+    ACTOR_LOG_PROBS,
     ACTORS,
     ALGOS,
     CRITICS,
@@ -55,7 +56,8 @@ def validate(
     need(cfg.sacflow_velocity in SACFLOW_VELOCITIES, "sacflow_velocity",
          "one of " + ", ".join(SACFLOW_VELOCITIES))  # fmt: skip
     need(cfg.trace in TRACES, "trace", "one of " + ", ".join(TRACES))
-    need(cfg.actor_log_prob in ("trace", "exact"), "actor_log_prob", "trace or exact")
+    need(cfg.actor_log_prob in ACTOR_LOG_PROBS, "actor_log_prob",
+         "one of " + ", ".join(ACTOR_LOG_PROBS))  # fmt: skip
     need(cfg.actor_log_prob == "trace" or (cfg.actor == "flow" and cfg.algo in ("fpdrl", "sac")),
          "actor_log_prob", "trace unless --actor flow (only the flow's "
          "log-prob is an estimate)")  # fmt: skip
