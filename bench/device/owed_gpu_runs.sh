@@ -30,8 +30,8 @@ case "${1:-1}" in
       # critic's target keeps hutchinson2: logdet's cost on the actor's quarter batch alone);
       # fpdrl_upd2: 2 updates per vectorised step; fpdrl_k2: K = 2 Euler steps (half the flow's
       # work; fitted as well as K = 4 on the known-critic probe); fpdrl_enc2: a 2 x 256 state
-      # encoder. Each run
-      # dir comes back as $OUT/diag_<variant>.tgz (a call returns at most 8 files).
+      # encoder. Each run dir comes back as $OUT/diag_<variant>.tgz (a call returns at most 8
+      # files); unpack them here and read with python -m fpdrl_mjx.report diag_* --at-minutes 2
       MINUTES=${MINUTES:-2.5}
       for v in ${VARIANTS:-sac fpdrl}; do
         case $v in
@@ -60,7 +60,8 @@ case "${1:-1}" in
       # with the card to itself, MINUTES (9: the longest a call allows) with the compile
       # included; three calls (SEED=0, 1, 2), then Brax PPO on the same card for as long (block
       # 4: TRAINERS=brax_ppo MINUTES=9); FLAGS: more flags (humanoid: "--actor-batch-size 2048",
-      # ant's lever, unmeasured there); join with python -m fpdrl_mjx.report $OUT/goal_* --at-minutes 5 9
+      # ant's lever, unmeasured there); the run dir comes back as $OUT/goal_<env>_seed<S>.tgz:
+      # unpack the calls' archives here and join with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}
       timeout $(python3 -c "print(int(60 * ${MINUTES:-9} + 25))") python run.py --env "${ENV:-ant}" \
         --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
