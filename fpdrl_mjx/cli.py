@@ -45,7 +45,7 @@ def parse(argv: list[str]):
     change the saved state's shapes or its task."""
     from fpdrl_mjx.config import ConfigError, flag
     from fpdrl_mjx.presets import PAPER, PAPER_PROTOCOL, PRESETS, preset_for
-    from fpdrl_mjx.validate import FIXED_ON_RESTORE
+    from fpdrl_mjx.validate import FIXED_ON_RESTORE, takes_actor_log_prob
 
     known = _pre_parse(argv)
     saved = None
@@ -80,6 +80,11 @@ def parse(argv: list[str]):
             f"actor on {rows} rows of each batch (--actor-batch-size), which must divide it; "
             "give --actor-batch-size too (equal to --batch-size: the whole batch)"
         )
+    given_here = any(a == "--actor-log-prob" or a.startswith("--actor-log-prob=") for a in argv)
+    if saved is None and not given_here and not takes_actor_log_prob(cfg):
+        # a preset's choice for the flow's log-prob (ant's exact density) where the run has no
+        # such flow (the SAC mode, --algo td3, ...): the default, which the run ignores
+        cfg = dataclasses.replace(cfg, actor_log_prob="trace")
     if saved is not None:
         for f in FIXED_ON_RESTORE:
             if getattr(cfg, f) != getattr(saved, f):

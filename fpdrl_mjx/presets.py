@@ -17,12 +17,23 @@ LOCOMOTION: dict[str, Any] = dict(
 )
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # ant (d = 8): the paper's trace (`auto`: Hutchinson above d = 6) collapsed where
-    # hutchinson2 (same cost) kept learning (docs/logprob.md); `--trace auto` gives the paper's.
-    # The actor's gradient (and the temperature's) on a quarter of the batch: the flow's update
-    # is its cost, and this ran 1.9x its updates/s, learning about as much per update (one seed,
-    # BENCHMARKS.md).
-    "ant": {**LOCOMOTION, "trace": "hutchinson2", "actor_batch_size": 2048},
+    # ant (d = 8). The flow's update is the loop's cost, so the preset buys updates/s:
+    # - the actor's gradient (and the temperature's) on a quarter of the batch: 1.9x the
+    #   updates/s, learning about as much per update;
+    # - K = 2 Euler steps: half the flow's work again;
+    # - the exact density (logdet) in the actor's and temperature's losses, on that quarter:
+    #   with a trace estimate there, the flow inflated the estimate (Euler steps folding, the
+    #   estimate ~25 nats above the policy's true entropy) and its return stalled; the critic's
+    #   target keeps hutchinson2 (the paper's trace, `auto`, collapsed in 2 of 3 runs).
+    # One seed each on a GPU (BENCHMARKS.md, docs/logprob.md); `--preset paper` gives the
+    # paper's K = 4, trace and whole batch.
+    "ant": {
+        **LOCOMOTION,
+        "trace": "hutchinson2",
+        "actor_batch_size": 2048,
+        "flow_steps": 2,
+        "actor_log_prob": "exact",
+    },
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,
     "walker2d": LOCOMOTION,
@@ -120,6 +131,7 @@ PAPER: dict[str, Any] = dict(
     num_quantiles=32,
     flow_steps=4,
     trace="auto",  # exact trace up to 6 action dims, Hutchinson above
+    actor_log_prob="trace",
     reward_scale=1.0,
 )
 # The scale settings a preset may keep under `--preset paper`.

@@ -28,6 +28,12 @@ FIXED_ON_RESTORE = (
 )  # fmt: skip
 
 
+def takes_actor_log_prob(cfg: Config) -> bool:
+    """Whether --actor-log-prob chooses anything: a flow actor whose log-prob the SAC losses
+    take (FP-DRL's and SAC's update; the other algorithms' actors have their own)."""
+    return cfg.actor == "flow" and cfg.algo in ("fpdrl", "sac")
+
+
 def validate(
     cfg: Config,
     env_names: tuple[str, ...],
@@ -58,9 +64,8 @@ def validate(
     need(cfg.trace in TRACES, "trace", "one of " + ", ".join(TRACES))
     need(cfg.actor_log_prob in ACTOR_LOG_PROBS, "actor_log_prob",
          "one of " + ", ".join(ACTOR_LOG_PROBS))  # fmt: skip
-    need(cfg.actor_log_prob == "trace" or (cfg.actor == "flow" and cfg.algo in ("fpdrl", "sac")),
-         "actor_log_prob", "trace unless --actor flow (only the flow's "
-         "log-prob is an estimate)")  # fmt: skip
+    need(cfg.actor_log_prob == "trace" or takes_actor_log_prob(cfg), "actor_log_prob",
+         "trace unless --actor flow (only the flow's log-prob is an estimate)")  # fmt: skip
     need(cfg.matmul_dtype in MATMUL_DTYPES, "matmul_dtype", "one of " + ", ".join(MATMUL_DTYPES))
     for f in ("num_envs", "total_steps", "episode_length", "buffer_size", "batch_size"):
         need(getattr(cfg, f) > 0, f, "an integer > 0")

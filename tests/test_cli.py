@@ -286,6 +286,20 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     )
     assert cli.parse(["--env", "humanoid", "--preset", "paper"])[0].reward_scale == 1.0
     assert (ant.actor_batch_size, paper.actor_batch_size) == (2048, None)
+    assert (ant.flow_steps, ant.actor_log_prob) == (2, "exact")
+    assert (paper.flow_steps, paper.actor_log_prob) == (4, "trace")
+
+
+def test_ant_presets_exact_density_is_dropped_where_the_run_has_no_flow_log_prob():
+    # the SAC mode and the other algorithms run on ant's preset; the flag itself stays refused
+    sac = cli.parse(["--env", "ant", "--actor", "gaussian", "--critic", "mean"])[0]
+    assert (sac.actor_log_prob, sac.actor_batch_size) == ("trace", 2048)
+    for algo in ("td3", "dacer", "sac-flow", "dsac-t"):
+        assert cli.parse(["--env", "ant", "--algo", algo])[0].actor_log_prob == "trace"
+    flow_sac = cli.parse(["--env", "ant", "--algo", "sac", "--actor", "flow"])[0]
+    assert flow_sac.actor_log_prob == "exact"
+    flagged = ["--env", "ant", "--actor", "gaussian", "--actor-log-prob", "exact"]
+    assert cli.parse(flagged)[0].actor_log_prob == "exact"  # kept: validate refuses it (above)
 
 
 def test_ant_presets_actor_rows_must_divide_a_batch_given_on_the_command_line():
