@@ -226,8 +226,8 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     def density_diagnostics(state: TrainState) -> Metrics:
         """At (up to) 256 of the envs' current states: `entropy_true`, -E log pi by the sampler's
         exact density (what `entropy`, the losses' estimate such as the flow's trace, would be
-        if it were exact), and for the flow `euler_folds`, the fraction of Euler steps whose
-        map folds (det(I + dt J) <= 0: there that density, which assumes a one-to-one map, is
+        if it were exact), and for the flow `euler_folds`, the fraction of Euler steps with
+        det(I + dt J) <= 0 (where a map folds, that density, which assumes a one-to-one map, is
         wrong). Once per chunk, from a key folded off the state's: the training stream is
         untouched."""
         if not actor.has_density:

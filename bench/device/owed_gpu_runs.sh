@@ -23,29 +23,27 @@ case "${1:-1}" in
   17) # issues 25 and 24 in one call: our SAC mode and FP-DRL on ant, MINUTES (2.5) each,
       # compile included, one after another (VARIANTS: any of those below), then the flow
       # update's ms per piece (reference vs batched, hutchinson2) and kernels (FLOW_COST=0: not).
-      # The preset trains the actor on a quarter of the batch; *_full: on the whole batch (as
-      # before 2026-12-21); fpdrl_delay2: the actor every second update; fpdrl_logdet: the
-      # sampler's exact density (does it stop the folds, and at what cost in updates/s?);
-      # fpdrl_exact_actor: that density in the actor's and temperature's losses only (the
-      # critic's target keeps hutchinson2: logdet's cost on the actor's quarter batch alone);
-      # fpdrl_upd2: 2 updates per vectorised step; fpdrl_k2: K = 2 Euler steps (half the flow's
-      # work; fitted as well as K = 4 on the known-critic probe); fpdrl_enc2: a 2 x 256 state
-      # encoder. Each run dir comes back as $OUT/diag_<variant>.tgz (a call returns at most 8
-      # files); unpack them here and read with python -m fpdrl_mjx.report diag_* --at-minutes 2
+      # The preset: the actor on a quarter of the batch, K = 2, the exact density in the actor's
+      # losses; *_full: the actor on the whole batch; fpdrl_delay2: the actor every second
+      # update; fpdrl_logdet: the exact density in the critic's target too; fpdrl_trace_actor:
+      # hutchinson2 in the actor's losses (the preset before the exact density); fpdrl_k4: K = 4;
+      # fpdrl_upd2: 2 updates per vectorised step; fpdrl_enc2: a 2 x 256 state encoder. Each
+      # run dir comes back as $OUT/diag_<variant>.tgz (a call returns at most 8 files); unpack
+      # them here and read with python -m fpdrl_mjx.report diag_* --at-minutes 2
       MINUTES=${MINUTES:-2.5}
       for v in ${VARIANTS:-sac fpdrl}; do
         case $v in
           sac) flags="--actor gaussian --critic mean --eval-every 8388608" ;;
           sac_full) flags="--actor gaussian --critic mean --eval-every 8388608 --actor-batch-size 8192" ;;
-          fpdrl) flags="--eval-every 524288" ;;
-          fpdrl_full) flags="--eval-every 524288 --actor-batch-size 8192" ;;
-          fpdrl_delay2) flags="--eval-every 524288 --policy-delay 2" ;;
-          fpdrl_logdet) flags="--eval-every 524288 --trace logdet" ;;
-          fpdrl_exact_actor) flags="--eval-every 524288 --actor-log-prob exact" ;;
+          fpdrl) flags="--eval-every 1048576" ;;
+          fpdrl_full) flags="--eval-every 1048576 --actor-batch-size 8192" ;;
+          fpdrl_delay2) flags="--eval-every 1048576 --policy-delay 2" ;;
+          fpdrl_logdet) flags="--eval-every 1048576 --trace logdet" ;;
+          fpdrl_trace_actor) flags="--eval-every 1048576 --actor-log-prob trace" ;;
+          fpdrl_k4) flags="--eval-every 1048576 --flow-steps 4" ;;
           fpdrl_upd2) flags="--eval-every 1048576 --updates-per-step 2" ;;
-          fpdrl_k2) flags="--eval-every 524288 --flow-steps 2" ;;
-          fpdrl_enc2) flags="--eval-every 524288 --flow-encoder-layers 2" ;;
-          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_logdet fpdrl_exact_actor fpdrl_upd2 fpdrl_k2 fpdrl_enc2)" >&2
+          fpdrl_enc2) flags="--eval-every 1048576 --flow-encoder-layers 2" ;;
+          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2)" >&2
              continue ;;
         esac
         timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
@@ -59,13 +57,14 @@ case "${1:-1}" in
   23) # issue 25's goal: the default command on ENV (ant; humanoid next), one seed (SEED) a call
       # with the card to itself, MINUTES (9: the longest a call allows) with the compile
       # included; three calls (SEED=0, 1, 2), then Brax PPO on the same card for as long (block
-      # 4: TRAINERS=brax_ppo MINUTES=9); FLAGS: more flags (humanoid: "--actor-batch-size 2048",
-      # ant's lever, unmeasured there); the run dir comes back as $OUT/goal_<env>_seed<S>.tgz:
+      # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000); FLAGS: more flags (humanoid:
+      # "--actor-batch-size 2048 --flow-steps 2 --actor-log-prob exact", ant's preset, unmeasured
+      # there); an eval every 1M env steps (~1.5 s each); the run dir comes back as $OUT/goal_<env>_seed<S>.tgz:
       # unpack the calls' archives here and join with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}
       timeout $(python3 -c "print(int(60 * ${MINUTES:-9} + 25))") python run.py --env "${ENV:-ant}" \
         --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
-        --total-steps 400000000 --eval-every 524288 --checkpoint-every 0 --no-checkpoint-buffer \
+        --total-steps 400000000 --eval-every 1048576 --checkpoint-every 0 --no-checkpoint-buffer \
         --run-dir "$OUT"/$name ${FLAGS:-} 2>&1 | grep -v -iE "warn|warp" | tail -4
       rm -rf "$OUT"/$name/checkpoints
       (cd "$OUT" && tar czf $name.tgz $name && rm -rf $name) ;;
@@ -145,8 +144,11 @@ case "${1:-1}" in
       # put together after with python -m bench.learning --merge A/learning.json B/learning.json --trainers;
       # OURS_FLAGS tries other settings for ours (e.g. "--batch-size 2048": the loop is bound by
       # the flow's updates/s, 91 at batch 8192 on an H100, so smaller batches buy more updates)
+      # PPO_STEPS: Brax PPO's env steps (its default 100M end at ~5 minutes on an H200);
+      # EVALS: Brax's evaluations over its steps (SAC's first one came at 1.9 minutes)
       timeout 590 python -m bench.learning --env ant --minutes "${MINUTES:-4}" \
-        --ours-flags "--eval-every 524288 ${OURS_FLAGS:-}" \
+        --ours-flags "--eval-every 1048576 ${OURS_FLAGS:-}" \
+        --ppo-steps "${PPO_STEPS:-100000000}" --evals "${EVALS:-40}" \
         --trainers ${TRAINERS:-ours brax_ppo} --out-dir "$OUT"/learn 2>&1 \
         | grep -v -iE "warn|warp" | tail -12 ;;
   5)  # issues 7 and 6: 3 seeds vmapped vs 3 sequential runs; cost of --deterministic

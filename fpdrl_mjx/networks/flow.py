@@ -176,8 +176,10 @@ def flow_sample_and_logprob(
 
 
 def euler_folds(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
-    """[B]: the fraction of a0's K Euler maps a -> a + dt v(t, a) that fold (det(I + dt J) <= 0,
-    not one-to-one there), where the "logdet" density (which assumes they do not) is wrong."""
+    """[B]: the fraction of a0's K Euler maps a -> a + dt v(t, a) with det(I + dt J) <= 0 at a:
+    singular or orientation-reversing there. A map whose det changes sign folds (is not
+    one-to-one), and there the "logdet" density, which assumes it is, is wrong; one that
+    reverses orientation everywhere (a reflection) need not."""
     ts, dt = _time_grid(flow_steps, a0.dtype)
     eye = jnp.eye(a0.shape[-1], dtype=a0.dtype)
 
