@@ -305,8 +305,8 @@ def entropy_gap_note(record: dict[str, Any]) -> str | None:
     side = "above" if h > h_true else "below"
     return (
         f"note: the entropy the losses use ({h:.1f} nats) is {abs(h - h_true):.1f} nats {side} the "
-        f"policy's true entropy ({h_true:.1f}); the temperature follows the former, --trace logdet "
-        "makes them one (docs/logprob.md)"
+        f"policy's true entropy ({h_true:.1f}); the temperature follows the former, "
+        "--actor-log-prob exact (or --trace logdet) makes them one (docs/logprob.md)"
     )
 
 

@@ -146,7 +146,7 @@ def test_entropy_gap_note():
     note = train.entropy_gap_note({"entropy": 11.9, "entropy_true": -18.3})  # ant, H200
     assert note is not None and "\n" not in note
     assert "(11.9 nats) is 30.2 nats above the policy's true entropy (-18.3)" in note
-    assert "--trace logdet" in note
+    assert "--actor-log-prob exact" in note and "--trace logdet" in note
     low = train.entropy_gap_note({"entropy": -10.0, "entropy_true": -2.0})
     assert low is not None and "8.0 nats below" in low
 
