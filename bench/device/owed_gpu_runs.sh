@@ -28,11 +28,15 @@ case "${1:-1}" in
       # update; fpdrl_actor1024: on an eighth of the batch (the exact density's cost is the
       # actor's rows); fpdrl_logdet: the exact density in the critic's target too; fpdrl_trace_actor:
       # hutchinson2 in the actor's losses (the preset before the exact density); fpdrl_k4: K = 4;
-      # fpdrl_upd2: 2 updates per vectorised step; fpdrl_enc2: a 2 x 256 state encoder. Each
+      # fpdrl_upd2: 2 updates per vectorised step; fpdrl_enc2: a 2 x 256 state encoder;
+      # fpdrl_autotune0: the preset without XLA's GPU autotuning (the compile is 49 s of a
+      # 5-minute budget: does it shorten, and what does it cost in updates/s? Its config is
+      # fpdrl's, so report it on its own: report would pool the two as seeds). Each
       # run dir comes back as $OUT/diag_<variant>.tgz (a call returns at most 8 files); unpack
       # them here and read with python -m fpdrl_mjx.report diag_* --at-minutes 2
       MINUTES=${MINUTES:-2.5}
       for v in ${VARIANTS:-sac fpdrl}; do
+        xla=""
         case $v in
           sac) flags="--actor gaussian --critic mean --eval-every 8388608" ;;
           sac_full) flags="--actor gaussian --critic mean --eval-every 8388608 --actor-batch-size 8192" ;;
@@ -45,10 +49,11 @@ case "${1:-1}" in
           fpdrl_k4) flags="--eval-every 1048576 --flow-steps 4" ;;
           fpdrl_upd2) flags="--eval-every 1048576 --updates-per-step 2" ;;
           fpdrl_enc2) flags="--eval-every 1048576 --flow-encoder-layers 2" ;;
-          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2)" >&2
+          fpdrl_autotune0) flags="--eval-every 1048576"; xla="--xla_gpu_autotune_level=0" ;;
+          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2 fpdrl_autotune0)" >&2
              continue ;;
         esac
-        timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
+        XLA_FLAGS="${XLA_FLAGS:-} $xla" timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
           --num-envs 2048 --max-minutes "$MINUTES" --total-steps 400000000 --checkpoint-every 0 \
           --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
         rm -rf "$OUT"/diag_$v/checkpoints
