@@ -125,7 +125,7 @@ def plot(curves: dict[str, list[dict]], out: Path, env: str) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7, 4), dpi=100)
+    fig = Figure(figsize=(7, 4 + 0.25 * len(curves)), dpi=100)  # the legend goes below
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     for name, pts in curves.items():
@@ -137,7 +137,7 @@ def plot(curves: dict[str, list[dict]], out: Path, env: str) -> None:
     ax.set_ylabel("eval return")
     ax.set_title(env)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.15), fontsize="small", frameon=False)
     fig.tight_layout()
     fig.savefig(out)
 
