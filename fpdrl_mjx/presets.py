@@ -22,11 +22,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     #   updates/s, learning about as much per update;
     # - K = 2 Euler steps: half the flow's work again;
     # - the exact density (logdet) in the actor's and temperature's losses, on that quarter:
-    #   with a trace estimate there, the flow inflated the estimate (Euler steps folding, the
-    #   estimate ~25 nats above the policy's true entropy) and its return stalled; the critic's
-    #   target keeps hutchinson2 (the paper's trace, `auto`, collapsed in 2 of 3 runs).
-    # One seed each on a GPU (BENCHMARKS.md, docs/logprob.md); `--preset paper` gives the
-    # paper's K = 4, trace and whole batch.
+    #   with a trace estimate there the flow inflates the estimate, far above its true
+    #   entropy, and the temperature follows the estimate down; the critic's target keeps
+    #   hutchinson2, which the paper's trace (`auto`) did not match on ant.
+    # BENCHMARKS.md and docs/logprob.md have the runs; `--preset paper` gives the paper's K = 4,
+    # trace and whole batch.
     "ant": {
         **LOCOMOTION,
         "trace": "hutchinson2",
