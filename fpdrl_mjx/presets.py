@@ -24,7 +24,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # - the exact density (logdet) in the actor's and temperature's losses, on that quarter:
     #   with a trace estimate there the flow inflates the estimate, far above its true
     #   entropy, and the temperature follows the estimate down; the critic's target keeps
-    #   hutchinson2, which the paper's trace (`auto`) did not match on ant.
+    #   hutchinson2 (with the paper's trace, `auto`, training collapsed on ant).
     # BENCHMARKS.md and docs/logprob.md have the runs; `--preset paper` gives the paper's K = 4,
     # trace and whole batch.
     "ant": {
