@@ -298,8 +298,9 @@ def test_ant_presets_exact_density_is_dropped_where_the_run_has_no_flow_log_prob
         assert cli.parse(["--env", "ant", "--algo", algo])[0].actor_log_prob == "trace"
     flow_sac = cli.parse(["--env", "ant", "--algo", "sac", "--actor", "flow"])[0]
     assert flow_sac.actor_log_prob == "exact"
-    flagged = ["--env", "ant", "--actor", "gaussian", "--actor-log-prob", "exact"]
-    assert cli.parse(flagged)[0].actor_log_prob == "exact"  # kept: validate refuses it (above)
+    for given in (["--actor-log-prob", "exact"], ["--actor_log_prob=exact"]):
+        flagged = ["--env", "ant", "--actor", "gaussian", *given]
+        assert cli.parse(flagged)[0].actor_log_prob == "exact"  # kept: validate refuses it
 
 
 def test_ant_presets_actor_rows_must_divide_a_batch_given_on_the_command_line():
