@@ -103,7 +103,7 @@ case "${1:-1}" in
       # FastSAC's: gamma 0.97, tau 0.1, critic LayerNorm, alpha from 0.01), MINUTES
       timeout $((60 * ${MINUTES:-5} + 40)) python run.py --env ant --num-envs 2048 \
         ${REGIME:---gamma 0.97 --tau 0.1 --critic-layer-norm --init-alpha 0.01} \
-        --max-minutes "${MINUTES:-5}" --total-steps 400000000 --eval-every 524288 \
+        --max-minutes "${MINUTES:-5}" --total-steps 400000000 --eval-every 1048576 \
         --checkpoint-every 0 --no-checkpoint-buffer --run-dir "$OUT"/regime_fpdrl 2>&1 \
         | grep -v -iE "warn|warp" | tail -4
       rm -rf "$OUT"/regime_fpdrl/checkpoints ;;
@@ -116,7 +116,7 @@ case "${1:-1}" in
       d="$OUT"/sweep_${sweep%%=*}
       timeout $((60 * ${MINUTES:-5} + 40)) python run.py --env ant --num-envs 2048 \
         --sweep "$sweep" --max-minutes "${MINUTES:-5}" --total-steps 400000000 \
-        --eval-every 524288 --checkpoint-every 0 --no-checkpoint-buffer \
+        --eval-every 1048576 --checkpoint-every 0 --no-checkpoint-buffer \
         --run-dir "$d" 2>&1 | grep -v -iE "warn|warp" | tail -4
       rm -rf "$d"/checkpoints ;;
   16) # issue 26: the paper's comparison, ALGOS (two a call: 4 minutes each, compile included)
