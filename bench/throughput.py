@@ -55,12 +55,12 @@ def run_ours(
     critic: str,
     dtype: str = "float32",
     variants: int = 1,
-    **regime: int,
+    **regime: int | str,
 ) -> dict:
     """Our trainer; `variants` > 1 sweeps tau over that many values (one program, `variants`
     members): env-steps/s then counts every member's steps, chunk_s is a chunk's wall-clock.
     `regime`: Config fields that spend fewer flow passes per critic update (policy_delay,
-    actor_batch_size)."""
+    actor_batch_size) or change the flow's work (flow_steps, actor_log_prob)."""
     import dataclasses
 
     from fpdrl_mjx.train import train
@@ -152,6 +152,16 @@ VARIANTS = {
     "fpdrl_delay2": lambda a: run_ours(a, "flow", "quantile", policy_delay=2),
     "fpdrl_actor_quarter": lambda a: run_ours(
         a, "flow", "quantile", actor_batch_size=a.batch_size // 4
+    ),
+    # the ant preset's flow: the actor on a quarter of the batch, K = 2, the exact density in
+    # the actor's losses (at this script's Brax SAC widths)
+    "fpdrl_ant_preset": lambda a: run_ours(
+        a,
+        "flow",
+        "quantile",
+        actor_batch_size=a.batch_size // 4,
+        flow_steps=2,
+        actor_log_prob="exact",
     ),
     "brax_sac": run_brax_sac,
 }

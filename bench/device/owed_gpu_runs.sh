@@ -13,7 +13,7 @@ case "${1:-1}" in
       timeout 120 python -m bench.flow_cost --kernels --no-account --batch 8192 --traces hutchinson2 \
         --out "$OUT"/flow_kernels.json 2>&1 | grep -v -iE "warn|warp" | tail -12
       timeout 190 python -m bench.throughput --env ant --num-envs 2048 --chunks 2 --variants fpdrl \
-        fpdrl_delay2 fpdrl_actor_quarter sac brax_sac --out "$OUT"/throughput_regime.json 2>&1 \
+        fpdrl_delay2 fpdrl_actor_quarter fpdrl_ant_preset sac brax_sac --out "$OUT"/throughput_regime.json 2>&1 \
         | grep -v -iE "warn|warp" | tail -10 ;;
   15) # issue 23: --sweep's cost, a chunk's wall-clock with 1, 4 and 8 variants in one program,
       # the SAC mode and FP-DRL (ENVS: 512 in one call, 2048 in another)
