@@ -80,7 +80,7 @@ def parse(argv: list[str]):
             f"actor on {rows} rows of each batch (--actor-batch-size), which must divide it; "
             "give --actor-batch-size too (equal to --batch-size: the whole batch)"
         )
-    given_here = any(a.replace("_", "-").split("=")[0] == "--actor-log-prob" for a in argv)
+    given_here = any(a.replace("_", "-").split("=")[0] == flag("actor_log_prob") for a in argv)
     if saved is None and not given_here and not takes_actor_log_prob(cfg):
         # a preset's choice for the flow's log-prob (ant's exact density) where the run has no
         # such flow (the SAC mode, --algo td3, ...): the default, which the run ignores
