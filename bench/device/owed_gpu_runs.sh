@@ -25,8 +25,8 @@ case "${1:-1}" in
       # update's ms per piece (reference vs batched, hutchinson2) and kernels (FLOW_COST=0: not).
       # The preset: the actor on a quarter of the batch, K = 2, the exact density in the actor's
       # losses; *_full: the actor on the whole batch; fpdrl_delay2: the actor every second
-      # update; fpdrl_actor1024: on an eighth of the batch (the exact density's cost is the
-      # actor's rows); fpdrl_logdet: the exact density in the critic's target too; fpdrl_trace_actor:
+      # update; fpdrl_actor1024 / fpdrl_actor512: on an eighth / a sixteenth of the batch (the exact
+      # density's cost is the actor's rows); fpdrl_logdet: the exact density in the critic's target too; fpdrl_trace_actor:
       # hutchinson2 in the actor's losses (the preset before the exact density); fpdrl_k4: K = 4;
       # fpdrl_upd2: 2 updates per vectorised step; fpdrl_enc2: a 2 x 256 state encoder;
       # fpdrl_autotune0: the preset without XLA's GPU autotuning (the compile is 49 s of a
@@ -44,13 +44,14 @@ case "${1:-1}" in
           fpdrl_full) flags="--eval-every 1048576 --actor-batch-size 8192" ;;
           fpdrl_delay2) flags="--eval-every 1048576 --policy-delay 2" ;;
           fpdrl_actor1024) flags="--eval-every 1048576 --actor-batch-size 1024" ;;
+          fpdrl_actor512) flags="--eval-every 1048576 --actor-batch-size 512" ;;
           fpdrl_logdet) flags="--eval-every 1048576 --trace logdet" ;;
           fpdrl_trace_actor) flags="--eval-every 1048576 --actor-log-prob trace" ;;
           fpdrl_k4) flags="--eval-every 1048576 --flow-steps 4" ;;
           fpdrl_upd2) flags="--eval-every 1048576 --updates-per-step 2" ;;
           fpdrl_enc2) flags="--eval-every 1048576 --flow-encoder-layers 2" ;;
           fpdrl_autotune0) flags="--eval-every 1048576"; xla="--xla_gpu_autotune_level=0" ;;
-          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2 fpdrl_autotune0)" >&2
+          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_actor512 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2 fpdrl_autotune0)" >&2
              continue ;;
         esac
         XLA_FLAGS="${XLA_FLAGS:-} $xla" timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
