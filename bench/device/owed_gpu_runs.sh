@@ -54,7 +54,7 @@ case "${1:-1}" in
           *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_actor512 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2 fpdrl_autotune0)" >&2
              continue ;;
         esac
-        XLA_FLAGS="${XLA_FLAGS:-} $xla" timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
+        XLA_FLAGS=$(echo ${XLA_FLAGS:-} $xla) timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
           --num-envs 2048 --max-minutes "$MINUTES" --total-steps 400000000 --checkpoint-every 0 \
           --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
         rm -rf "$OUT"/diag_$v/checkpoints
