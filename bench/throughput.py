@@ -153,13 +153,13 @@ VARIANTS = {
     "fpdrl_actor_quarter": lambda a: run_ours(
         a, "flow", "quantile", actor_batch_size=a.batch_size // 4
     ),
-    # the ant preset's flow: the actor on a quarter of the batch, K = 2, the exact density in
+    # the ant preset's flow: the actor on a sixteenth of the batch, K = 2, the exact density in
     # the actor's losses (at this script's Brax SAC widths)
     "fpdrl_ant_preset": lambda a: run_ours(
         a,
         "flow",
         "quantile",
-        actor_batch_size=a.batch_size // 4,
+        actor_batch_size=a.batch_size // 16,
         flow_steps=2,
         actor_log_prob="exact",
     ),

@@ -18,10 +18,11 @@ LOCOMOTION: dict[str, Any] = dict(
 
 PRESETS: dict[str, dict[str, Any]] = {
     # ant (d = 8). The flow's update is the loop's cost, so the preset buys updates/s:
-    # - the actor's gradient (and the temperature's) on a quarter of the batch: 1.9x the
-    #   updates/s, learning about as much per update;
+    # - the actor's gradient (and the temperature's) on a sixteenth of the batch (512 rows):
+    #   the critic's update on all 8192 learns as much per update at 1/4, 1/8 and 1/16 of it,
+    #   and 1/16 runs 1.6x the updates/s of 1/4 with the exact density below;
     # - K = 2 Euler steps: half the flow's work again;
-    # - the exact density (logdet) in the actor's and temperature's losses, on that quarter:
+    # - the exact density (logdet) in the actor's and temperature's losses, on those rows:
     #   with a trace estimate there the flow inflates the estimate, far above its true
     #   entropy, and the temperature follows the estimate down; the critic's target keeps
     #   hutchinson2 (with the paper's trace, `auto`, training collapsed on ant).
@@ -30,7 +31,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "ant": {
         **LOCOMOTION,
         "trace": "hutchinson2",
-        "actor_batch_size": 2048,
+        "actor_batch_size": 512,
         "flow_steps": 2,
         "actor_log_prob": "exact",
     },

@@ -285,7 +285,7 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
         ant.total_steps,
     )
     assert cli.parse(["--env", "humanoid", "--preset", "paper"])[0].reward_scale == 1.0
-    assert (ant.actor_batch_size, paper.actor_batch_size) == (2048, None)
+    assert (ant.actor_batch_size, paper.actor_batch_size) == (512, None)
     assert (ant.flow_steps, ant.actor_log_prob) == (2, "exact")
     assert (paper.flow_steps, paper.actor_log_prob) == (4, "trace")
 
@@ -293,7 +293,7 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
 def test_ant_presets_exact_density_is_dropped_where_the_run_has_no_flow_log_prob():
     # the SAC mode and the other algorithms run on ant's preset; the flag itself stays refused
     sac = cli.parse(["--env", "ant", "--actor", "gaussian", "--critic", "mean"])[0]
-    assert (sac.actor_log_prob, sac.actor_batch_size) == ("trace", 2048)
+    assert (sac.actor_log_prob, sac.actor_batch_size) == ("trace", 512)
     for algo in ("td3", "dacer", "sac-flow", "dsac-t"):
         assert cli.parse(["--env", "ant", "--algo", algo])[0].actor_log_prob == "trace"
     flow_sac = cli.parse(["--env", "ant", "--algo", "sac", "--actor", "flow"])[0]
@@ -304,11 +304,11 @@ def test_ant_presets_exact_density_is_dropped_where_the_run_has_no_flow_log_prob
 
 
 def test_ant_presets_actor_rows_must_divide_a_batch_given_on_the_command_line():
-    assert cli.parse(["--env", "ant", "--batch-size", "4096"])[0].actor_batch_size == 2048
-    with pytest.raises(ConfigError, match="ant preset trains the actor on 2048 rows"):
-        cli.parse(["--env", "ant", "--batch-size", "1024"])
-    both = ["--env", "ant", "--batch-size", "1024", "--actor-batch-size", "1024"]
-    assert cli.parse(both)[0].actor_batch_size == 1024
+    assert cli.parse(["--env", "ant", "--batch-size", "4096"])[0].actor_batch_size == 512
+    with pytest.raises(ConfigError, match="ant preset trains the actor on 512 rows"):
+        cli.parse(["--env", "ant", "--batch-size", "768"])
+    both = ["--env", "ant", "--batch-size", "768", "--actor-batch-size", "256"]
+    assert cli.parse(both)[0].actor_batch_size == 256
 
 
 def test_a_task_keeps_its_episode_length_under_another_preset():

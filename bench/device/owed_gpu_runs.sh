@@ -23,10 +23,10 @@ case "${1:-1}" in
   17) # issues 25 and 24 in one call: our SAC mode and FP-DRL on ant, MINUTES (2.5) each,
       # compile included, one after another (VARIANTS: any of those below), then the flow
       # update's ms per piece (reference vs batched, hutchinson2) and kernels (FLOW_COST=0: not).
-      # The preset: the actor on a quarter of the batch, K = 2, the exact density in the actor's
-      # losses; *_full: the actor on the whole batch; fpdrl_delay2: the actor every second
-      # update; fpdrl_actor1024 / fpdrl_actor512: on an eighth / a sixteenth of the batch (the exact
-      # density's cost is the actor's rows); fpdrl_logdet: the exact density in the critic's target too; fpdrl_trace_actor:
+      # The preset: the actor on 512 rows (a sixteenth of the batch), K = 2, the exact density in
+      # the actor's losses; *_full: the actor on the whole batch; fpdrl_delay2: the actor every
+      # second update; fpdrl_actor1024 / fpdrl_actor2048: on an eighth / a quarter of the batch;
+      # fpdrl_logdet: the exact density in the critic's target too; fpdrl_trace_actor:
       # hutchinson2 in the actor's losses (the preset before the exact density); fpdrl_k4: K = 4;
       # fpdrl_upd2: 2 updates per vectorised step; fpdrl_enc2: a 2 x 256 state encoder;
       # fpdrl_autotune0: the preset without XLA's GPU autotuning (the compile is 49 s of a
@@ -44,14 +44,14 @@ case "${1:-1}" in
           fpdrl_full) flags="--eval-every 1048576 --actor-batch-size 8192" ;;
           fpdrl_delay2) flags="--eval-every 1048576 --policy-delay 2" ;;
           fpdrl_actor1024) flags="--eval-every 1048576 --actor-batch-size 1024" ;;
-          fpdrl_actor512) flags="--eval-every 1048576 --actor-batch-size 512" ;;
+          fpdrl_actor2048) flags="--eval-every 1048576 --actor-batch-size 2048" ;;
           fpdrl_logdet) flags="--eval-every 1048576 --trace logdet" ;;
           fpdrl_trace_actor) flags="--eval-every 1048576 --actor-log-prob trace" ;;
           fpdrl_k4) flags="--eval-every 1048576 --flow-steps 4" ;;
           fpdrl_upd2) flags="--eval-every 1048576 --updates-per-step 2" ;;
           fpdrl_enc2) flags="--eval-every 1048576 --flow-encoder-layers 2" ;;
           fpdrl_autotune0) flags="--eval-every 1048576"; xla="--xla_gpu_autotune_level=0" ;;
-          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_actor512 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2 fpdrl_autotune0)" >&2
+          *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_actor2048 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2 fpdrl_autotune0)" >&2
              continue ;;
         esac
         XLA_FLAGS=$(echo ${XLA_FLAGS:-} $xla) timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
@@ -66,7 +66,7 @@ case "${1:-1}" in
       # with the card to itself, MINUTES (9: the longest a call allows) with the compile
       # included; three calls (SEED=0, 1, 2), then Brax PPO on the same card for as long (block
       # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000); FLAGS: more flags (humanoid:
-      # "--actor-batch-size 2048 --flow-steps 2 --actor-log-prob exact", ant's preset, unmeasured
+      # "--actor-batch-size 512 --flow-steps 2 --actor-log-prob exact", ant's preset, unmeasured
       # there); an eval every 1M env steps (~1.5 s each); the run dir comes back as $OUT/goal_<env>_seed<S>.tgz:
       # unpack the calls' archives here and join with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}
