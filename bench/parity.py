@@ -39,7 +39,8 @@ def summary(value: str, t: Trained) -> dict:
     # The last chunk's temperature and entropies (the last seed's; the losses' estimate and the
     # true one): where the flag is the trace mode, whether the two part is half the answer.
     last = t.records[-1] if t.records else {}
-    final = {k: last[k] for k in ("alpha", "entropy", "entropy_true") if k in last}
+    names = ("alpha", "entropy", "entropy_estimate", "entropy_true")
+    final = {k: last[k] for k in names if k in last}
     return {"value": value, "per_seed": per_seed, "mean": mean, "std": std,
             "env_steps_per_s": steady_env_steps_per_s(t.records), "final": final,
             "curve": [(x["env_steps"], x["eval_return"]) for x in t.records

@@ -226,10 +226,12 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     def density_diagnostics(state: TrainState) -> Metrics:
         """At (up to) 256 of the envs' current states: `entropy_true`, -E log pi by the sampler's
         exact density (what `entropy`, the losses' estimate such as the flow's trace, would be
-        if it were exact), and for the flow `euler_folds`, the fraction of Euler steps with
-        det(I + dt J) <= 0 (where a map folds, that density, which assumes a one-to-one map, is
-        wrong). Once per chunk, from a key folded off the state's: the training stream is
-        untouched."""
+        if it were exact); where `sample`'s log-prob is an estimate, `entropy_estimate`, that
+        estimate (`--trace`'s, which the critic's target takes even under `--actor-log-prob
+        exact`) on the same samples; and for the flow `euler_folds`, the fraction of Euler steps
+        with det(I + dt J) <= 0 (where a map folds, that density, which assumes a one-to-one
+        map, is wrong). Once per chunk, from a key folded off the state's: the training stream
+        is untouched."""
         if not actor.has_density:
             return {}
         obs = norm(state.obs_norm, state.env.obs[:DIAGNOSTIC_ROWS])
@@ -237,6 +239,9 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         _, logp = actor.sample_exact(state.learner.actor, obs, key)
         rows = total(jnp.float32(obs.shape[0]))
         out = {"entropy_true": total(jnp.sum(logp)) / -rows}
+        if not actor.exact_log_prob:
+            _, est = actor.sample(state.learner.actor, obs, key)
+            out["entropy_estimate"] = total(jnp.sum(est)) / -rows
         if actor.fold_fraction is not None:
             folds = actor.fold_fraction(state.learner.actor, obs, key)
             out["euler_folds"] = total(jnp.sum(folds)) / rows

@@ -294,20 +294,29 @@ def check_finite(cfg: Config, ms: list[dict[str, float]], env_steps: int) -> Non
 
 
 def entropy_gap_note(record: dict[str, Any]) -> str | None:
-    """A one-line note when the entropy the losses use and the sampler's true entropy (both in a
-    chunk's record) differ by more than ENTROPY_GAP_NATS, else None. The temperature follows the
-    former, so such a gap means it no longer holds the policy's real entropy (docs/logprob.md)."""
-    h, h_true = record.get("entropy"), record.get("entropy_true")
-    if h is None or h_true is None or not (np.isfinite(h) and np.isfinite(h_true)):
-        return None
-    if abs(h - h_true) <= ENTROPY_GAP_NATS:
-        return None
-    side = "above" if h > h_true else "below"
-    return (
-        f"note: the entropy the losses use ({h:.1f} nats) is {abs(h - h_true):.1f} nats {side} the "
-        f"policy's true entropy ({h_true:.1f}); the temperature follows the former, "
-        "--actor-log-prob exact (or --trace logdet) makes them one (docs/logprob.md)"
-    )
+    """A one-line note when an entropy estimate the update uses and the sampler's true entropy
+    (both in a chunk's record) differ by more than ENTROPY_GAP_NATS, else None: first the losses'
+    (`entropy`: the temperature follows it, so such a gap means it no longer holds the policy's
+    real entropy), then the critic target's (`entropy_estimate`, logged where it is `--trace`'s
+    estimate: its soft values carry alpha times the gap). docs/logprob.md."""
+    h_true = record.get("entropy_true")
+    for key, what, remedy in (
+        ("entropy", "the entropy the losses use",
+         "the temperature follows the former, --actor-log-prob exact (or --trace logdet) makes "
+         "them one"),
+        ("entropy_estimate", "the critic target's entropy estimate (--trace)",
+         "the target's soft values carry alpha times the gap, --trace logdet makes them one"),
+    ):  # fmt: skip
+        h = record.get(key)
+        if h is None or h_true is None or not (np.isfinite(h) and np.isfinite(h_true)):
+            continue
+        if abs(h - h_true) > ENTROPY_GAP_NATS:
+            side = "above" if h > h_true else "below"
+            return (
+                f"note: {what} ({h:.1f} nats) is {abs(h - h_true):.1f} nats {side} the "
+                f"policy's true entropy ({h_true:.1f}); {remedy} (docs/logprob.md)"
+            )
+    return None
 
 
 def peak_memory_gb() -> float | None:

@@ -99,6 +99,8 @@ def test_state_types_stable_and_one_trace(point_programs):
     # The once-a-chunk exact-density entropy, at other states than the updates' batches: near
     # the losses' estimate this early (a 2-D action near the initial near-identity flow).
     assert abs(m["entropy_true"] - m["entropy"]) < 0.5
+    # the trace's estimate (the critic target's) on the diagnostic's own samples, as near
+    assert abs(m["entropy_estimate"] - m["entropy_true"]) < 0.5
     assert 0.0 <= m["euler_folds"] <= 1.0  # the flow's: a Gaussian logs none
     # Learning actually changed the actor and alpha moved away from its initial value.
     assert not np.isclose(float(np.exp(state.learner.log_alpha)), cfg.init_alpha)
@@ -147,6 +149,7 @@ def test_ablation_combinations_run(actor, critic):
     m = jax.device_get(m)
     assert m["finite"] == 1.0 and np.isfinite(m["critic_loss"])
     assert ("euler_folds" in m) == (actor == "flow")  # only a flow's steps can fold
+    assert ("entropy_estimate" in m) == (actor == "flow")  # a Gaussian's log pi is exact
 
 
 def test_evaluation_compiles_once_across_chunks(point_programs):

@@ -149,6 +149,17 @@ def test_entropy_gap_note():
     assert "--actor-log-prob exact" in note and "--trace logdet" in note
     low = train.entropy_gap_note({"entropy": -10.0, "entropy_true": -2.0})
     assert low is not None and "8.0 nats below" in low
+    # Under --actor-log-prob exact the losses' entropy is the true one; the target's estimate
+    # (entropy_estimate) can still part from it, and gets its own note.
+    exact = {"entropy": -8.0, "entropy_true": -8.1}
+    assert train.entropy_gap_note({**exact, "entropy_estimate": -4.0}) is None
+    target = train.entropy_gap_note({**exact, "entropy_estimate": -1.0})
+    assert target is not None and "\n" not in target
+    assert "the critic target's entropy estimate (--trace) (-1.0 nats) is 7.1 nats above" in target
+    assert "--trace logdet" in target
+    gamed = {"entropy": 11.9, "entropy_true": -18.3, "entropy_estimate": 11.9}
+    both = train.entropy_gap_note(gamed)
+    assert both is not None and both.startswith("note: the entropy the losses use")
 
 
 def test_resume_is_bit_for_bit(run_a, tmp_path):
