@@ -76,6 +76,24 @@ case "${1:-1}" in
         --run-dir "$OUT"/$name ${FLAGS:-} 2>&1 | grep -v -iE "warn|warp" | tail -4
       rm -rf "$OUT"/$name/checkpoints
       (cd "$OUT" && tar czf $name.tgz $name && rm -rf $name) ;;
+  24) # issue 25: what holds the flow back per update on ant after ~8M env steps (its train
+      # return plateaus near 2,100 where the SAC mode's climbs on): the ant preset with one of
+      # FP-DRL's two networks swapped, each with the card to itself: the Gaussian actor with the
+      # quantile critic (GQ_MINUTES, 3.5: it runs fast), then the flow actor with the mean critic
+      # (FM_MINUTES, 5); the run dirs come back as $OUT/diag_<variant>.tgz; unpack them here and
+      # set them beside the preset's 8.8-minute run (bench/results/2026-12-21_h200_ant_actor_rows.json)
+      # with python -m bench.at_steps diag_* --every 2097152 --keys train_return train_length alpha
+      for v in gaussian_quantile flow_mean; do
+        case $v in
+          gaussian_quantile) flags="--actor gaussian --critic quantile"; m=${GQ_MINUTES:-3.5} ;;
+          flow_mean) flags="--actor flow --critic mean"; m=${FM_MINUTES:-5} ;;
+        esac
+        timeout $(python3 -c "print(int(60 * $m + 25))") python run.py --env ant --num-envs 2048 \
+          --max-minutes "$m" --total-steps 400000000 --eval-every 2097152 --checkpoint-every 0 \
+          --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
+        rm -rf "$OUT"/diag_$v/checkpoints
+        (cd "$OUT" && tar czf diag_$v.tgz diag_$v && rm -rf diag_$v)
+      done ;;
   18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
       # Playground's dmc/CheetahRun (ENVS_V4: any tasks), MINUTES each, their presets (the
       # locomotion scale); the run dirs are $OUT/task_<name, / as ->
