@@ -16,29 +16,30 @@ LOCOMOTION: dict[str, Any] = dict(
     num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_223_616
 )
 
+# The flow's update is the loop's cost at that scale, so the flow's settings buy updates/s
+# (measured on ant, d = 8; BENCHMARKS.md has the runs, docs/logprob.md the densities):
+# - the actor's gradient (and the temperature's) on 512 rows of each batch: the critic's update
+#   on all 8192 learns as much per update with the actor on 2048, 1024 or 512 rows, and 512
+#   runs 1.6x the updates/s of 2048 with the exact density below;
+# - K = 2 Euler steps: half the flow's work again;
+# - the exact density (logdet) in the actor's and temperature's losses, on those rows: with a
+#   trace estimate there the flow inflates the estimate, far above its true entropy, and the
+#   temperature follows the estimate down; the critic's target keeps hutchinson2 (with the
+#   paper's trace, `auto`, training collapsed on ant).
+# `--preset paper` gives the paper's K = 4, trace and whole batch.
+FLOW_AT_SCALE: dict[str, Any] = dict(
+    trace="hutchinson2", actor_batch_size=512, flow_steps=2, actor_log_prob="exact"
+)
+
 PRESETS: dict[str, dict[str, Any]] = {
-    # ant (d = 8). The flow's update is the loop's cost, so the preset buys updates/s:
-    # - the actor's gradient (and the temperature's) on a sixteenth of the batch (512 rows):
-    #   the critic's update on all 8192 learns as much per update at 1/4, 1/8 and 1/16 of it,
-    #   and 1/16 runs 1.6x the updates/s of 1/4 with the exact density below;
-    # - K = 2 Euler steps: half the flow's work again;
-    # - the exact density (logdet) in the actor's and temperature's losses, on those rows:
-    #   with a trace estimate there the flow inflates the estimate, far above its true
-    #   entropy, and the temperature follows the estimate down; the critic's target keeps
-    #   hutchinson2 (with the paper's trace, `auto`, training collapsed on ant).
-    # BENCHMARKS.md and docs/logprob.md have the runs; `--preset paper` gives the paper's K = 4,
-    # trace and whole batch.
-    "ant": {
-        **LOCOMOTION,
-        "trace": "hutchinson2",
-        "actor_batch_size": 512,
-        "flow_steps": 2,
-        "actor_log_prob": "exact",
-    },
+    "ant": {**LOCOMOTION, **FLOW_AT_SCALE},
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,
     "walker2d": LOCOMOTION,
-    "humanoid": {**LOCOMOTION, "total_steps": 20_185_088, "reward_scale": 0.1},
+    # humanoid (d = 17) takes ant's flow settings, unmeasured on it: by bench.flow_cost's account
+    # ~43 GFLOP of flow per update against ~141 with K = 4, `auto` (Hutchinson at d > 6) and
+    # the actor on the whole batch, and the same gaming where an estimate is in the actor's loss
+    "humanoid": {**LOCOMOTION, **FLOW_AT_SCALE, "total_steps": 20_185_088, "reward_scale": 0.1},
     "HalfCheetah-v4": LOCOMOTION,
     "Hopper-v4": LOCOMOTION,
     "Walker2d-v4": LOCOMOTION,

@@ -274,7 +274,12 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     # the preset is a default like any other: a flag given on the command line wins
     assert cli.parse(["--env", "ant"])[0].trace == "hutchinson2"
     assert cli.parse(["--env", "ant", "--trace", "auto"])[0].trace == "auto"
-    assert cli.parse(["--env", "humanoid"])[0].trace == "auto"  # not measured there: the paper's
+    # humanoid takes ant's flow settings (presets.FLOW_AT_SCALE), over its own scale
+    humanoid = cli.parse(["--env", "humanoid"])[0]
+    assert (humanoid.trace, humanoid.actor_log_prob) == ("hutchinson2", "exact")
+    assert (humanoid.flow_steps, humanoid.actor_batch_size) == (2, 512)
+    assert (humanoid.reward_scale, humanoid.total_steps) == (0.1, 20_185_088)
+    assert cli.parse(["--env", "halfcheetah"])[0].trace == "auto"  # not measured there: the paper's
     # --preset paper: the env's scale, the paper's (and standard SAC's) values
     paper, ant = cli.parse(["--env", "ant", "--preset", "paper"])[0], cli.parse(["--env", "ant"])[0]
     assert (paper.trace, paper.gamma, paper.tau) == ("auto", 0.99, 0.005)

@@ -65,11 +65,13 @@ case "${1:-1}" in
   23) # issue 25's goal: the default command on ENV (ant; humanoid next), one seed (SEED) a call
       # with the card to itself, MINUTES (9: the longest a call allows) with the compile
       # included; three calls (SEED=0, 1, 2), then Brax PPO on the same card for as long (block
-      # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000); FLAGS: more flags (humanoid:
-      # "--actor-batch-size 512 --flow-steps 2 --actor-log-prob exact", ant's preset, unmeasured
-      # there); an eval every 1M env steps (~1.5 s each); the run dir comes back as $OUT/goal_<env>_seed<S>.tgz:
-      # unpack the calls' archives here and join with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
-      name=goal_${ENV:-ant}_seed${SEED:-0}
+      # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000). FLAGS: more flags, TAG: a name for
+      # them (humanoid takes ant's flow settings unmeasured; against its preset before them:
+      # TAG=before FLAGS="--actor-batch-size 8192 --flow-steps 4 --trace auto --actor-log-prob
+      # trace"). An eval every 1M env steps (~1.5 s each); the run dir comes back as
+      # $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join with
+      # python -m fpdrl_mjx.report goal_* --at-minutes 5 9
+      name=goal_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
       timeout $(python3 -c "print(int(60 * ${MINUTES:-9} + 25))") python run.py --env "${ENV:-ant}" \
         --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
         --total-steps 400000000 --eval-every 1048576 --checkpoint-every 0 --no-checkpoint-buffer \
