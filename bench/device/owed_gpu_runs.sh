@@ -76,7 +76,10 @@ case "${1:-1}" in
         --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
         --total-steps 400000000 --eval-every 1048576 --checkpoint-every 0 --no-checkpoint-buffer \
         --run-dir "$OUT"/$name ${FLAGS:-} 2>&1 | grep -v -iE "warn|warp" | tail -4
-      rm -rf "$OUT"/$name/checkpoints
+      # the final checkpoint (no buffer, but the envs' states: up to ~50 MB before compression) in
+      # an archive of its own: one over the 16 MiB a file may bring back loses the policy, not
+      # the curves (unpack both here: python run.py --restore DIR --eval-only)
+      (cd "$OUT" && tar czf ${name}_ckpt.tgz $name/checkpoints && rm -rf $name/checkpoints)
       (cd "$OUT" && tar czf $name.tgz $name && rm -rf $name) ;;
   24) # issue 25: what holds the flow back per update on ant after ~8M env steps (its train
       # return plateaus near 2,100 where the SAC mode's climbs on): the ant preset with one of
@@ -93,7 +96,7 @@ case "${1:-1}" in
         timeout $(python3 -c "print(int(60 * $m + 25))") python run.py --env ant --num-envs 2048 \
           --max-minutes "$m" --total-steps 400000000 --eval-every 2097152 --checkpoint-every 0 \
           --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
-        rm -rf "$OUT"/diag_$v/checkpoints
+        (cd "$OUT" && tar czf diag_${v}_ckpt.tgz diag_$v/checkpoints && rm -rf diag_$v/checkpoints)
         (cd "$OUT" && tar czf diag_$v.tgz diag_$v && rm -rf diag_$v)
       done ;;
   18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
