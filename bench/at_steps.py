@@ -30,10 +30,8 @@ def members(run_dir: Path) -> dict[str, list[dict[str, Any]]]:
     of a run that trained several (their records carry "seed")."""
     out: dict[str, list[dict[str, Any]]] = {}
     for rec in read_metrics(run_dir):
-        name = run_dir.name
-        if "seed" in rec:
-            label = sweep.label(rec.get("variant") or {})
-            name += f"[{label + ' ' if label else ''}seed={rec['seed']}]"
+        variant, seed = sweep.record_member(rec)
+        name = run_dir.name if seed is None else sweep.member_name(run_dir.name, variant, seed)
         out.setdefault(name, []).append(rec)
     return out
 

@@ -19,6 +19,7 @@ import tempfile
 import time
 
 from bench import ROOT
+from fpdrl_mjx.presets import FLOW_AT_SCALE  # plain data: no JAX loaded
 
 
 def _peak_gb() -> float | None:
@@ -153,16 +154,9 @@ VARIANTS = {
     "fpdrl_actor_quarter": lambda a: run_ours(
         a, "flow", "quantile", actor_batch_size=a.batch_size // 4
     ),
-    # the ant preset's flow: the actor on a sixteenth of the batch, K = 2, the exact density in
-    # the actor's losses (at this script's Brax SAC widths)
-    "fpdrl_ant_preset": lambda a: run_ours(
-        a,
-        "flow",
-        "quantile",
-        actor_batch_size=a.batch_size // 16,
-        flow_steps=2,
-        actor_log_prob="exact",
-    ),
+    # the ant preset's flow settings (presets.FLOW_AT_SCALE: K = 2, the exact density on 512
+    # actor rows, hutchinson2 in the target), at this script's Brax SAC widths
+    "fpdrl_ant_preset": lambda a: run_ours(a, "flow", "quantile", **FLOW_AT_SCALE),
     "brax_sac": run_brax_sac,
 }
 

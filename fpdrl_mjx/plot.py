@@ -117,11 +117,11 @@ def load_run(run_dir: Path, label_key: str | None = None, label: str | None = No
         if math.isnan(ret) or math.isnan(steps):
             continue
         # Keyed by env_steps so a record logged again after a resume replaces the older one.
-        member = (sweep.label(rec.get("variant") or {}), rec.get("seed"))
-        by_member.setdefault(member, {})[steps] = rec
+        by_member.setdefault(sweep.record_member(rec), {})[steps] = rec
 
     curves = []
     for (variant, seed), recs in by_member.items():
+        name = run_dir.name if seed is None else sweep.member_name(run_dir.name, variant, seed)
         keys = sorted(recs)
         steps = np.array(keys, dtype=float)
         rows = [recs[k] for k in keys]
@@ -129,8 +129,7 @@ def load_run(run_dir: Path, label_key: str | None = None, label: str | None = No
         curves.append(
             Curve(
                 label=f"{label} {variant}" if variant else label,
-                name=run_dir.name
-                + ("" if seed is None else f"[{variant + ' ' if variant else ''}seed={seed}]"),
+                name=name,
                 env_steps=steps,
                 wall_min=_monotonic_wall(wall_s) / 60.0,
                 eval_return=np.array([float(r["eval_return"]) for r in rows], dtype=float),

@@ -157,8 +157,7 @@ def collect(run_dirs: Sequence[Path | str], minutes: float | None = None) -> Res
         env = str(config["env"])
         by_member: dict[tuple[str, Any], list[dict[str, Any]]] = {}
         for rec in records:
-            label = sweep.label(rec.get("variant") or {})
-            by_member.setdefault((label, rec.get("seed", config.get("seed"))), []).append(rec)
+            by_member.setdefault(sweep.record_member(rec, config.get("seed")), []).append(rec)
         if not by_member:
             _warn(f"{run_dir}: empty {METRICS_JSONL}; skipped")
             continue
@@ -166,9 +165,7 @@ def collect(run_dirs: Sequence[Path | str], minutes: float | None = None) -> Res
         total = _finite(config.get("total_steps"))
         for (label, seed), recs in by_member.items():
             algo = names[i] + (f" {label}" if label else "")
-            name = (
-                f"{run_dir}[{label + ' ' if label else ''}seed={seed}]" if multi else str(run_dir)
-            )
+            name = sweep.member_name(str(run_dir), label, seed) if multi else str(run_dir)
             try:
                 value = paper_metric(recs) if minutes is None else best_by_minutes(recs, minutes)
             except NoEvalError as e:

@@ -89,3 +89,14 @@ def label(variant: Variant) -> str:
 def members(cfg: Any) -> list[tuple[int, Variant, int]]:
     """(variant index, variant, seed) of every member, in the state's member order."""
     return [(i, v, cfg.seed + s) for i, v in enumerate(variants(cfg)) for s in range(cfg.num_seeds)]
+
+
+def record_member(record: dict[str, Any], seed: Any = None) -> tuple[str, Any]:
+    """(variant label, seed) of a metrics record; `seed` where the record names none (a run of
+    one member logs no "seed")."""
+    return label(record.get("variant") or {}), record.get("seed", seed)
+
+
+def member_name(run: str, variant: str, seed: Any) -> str:
+    """'RUN[gamma=0.97 seed=1]' (no variant: 'RUN[seed=1]'): one member of a run's records."""
+    return f"{run}[{variant + ' ' if variant else ''}seed={seed}]"

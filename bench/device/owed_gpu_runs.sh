@@ -4,6 +4,24 @@
 # (carry .whl; results land in $OUT).
 set -u
 source bench/device/gpu_prelude.sh
+
+# train NAME MINUTES KEEP -- RUN.PY FLAGS: one run of run.py for MINUTES (compile included), no
+# saves but the last, its run dir brought back as $OUT/NAME.tgz; KEEP "ckpt": the final
+# checkpoint (no buffer, but the envs' states: up to ~50 MB before compression) as
+# $OUT/NAME_ckpt.tgz, an archive of its own (one over the 16 MiB a file may bring back loses the
+# policy, not the curves; unpack both here: python run.py --restore DIR --eval-only); "-": dropped.
+train() {
+  local name=$1 minutes=$2 keep=$3
+  shift 4
+  timeout "$(python3 -c "print(int(60 * $minutes + 25))")" python run.py --max-minutes "$minutes" \
+    --total-steps 400000000 --checkpoint-every 0 --no-checkpoint-buffer --run-dir "$OUT/$name" "$@" \
+    2>&1 | grep -v -iE "warn|warp" | tail -4
+  if [ "$keep" = ckpt ]; then
+    (cd "$OUT" && tar czf "${name}_ckpt.tgz" "$name/checkpoints")
+  fi
+  rm -rf "$OUT/$name/checkpoints"
+  (cd "$OUT" && tar czf "$name.tgz" "$name" && rm -rf "$name")
+}
 case "${1:-1}" in
   14) # issue 24: the flow's update at batch 8192 on ant, the per-sample reference against the
       # batched path (ms per piece, TF32 as a variant), then its kernels; then the whole loop with
@@ -54,11 +72,7 @@ case "${1:-1}" in
           *) echo "block 17: unknown variant $v (sac sac_full fpdrl fpdrl_full fpdrl_delay2 fpdrl_actor1024 fpdrl_actor2048 fpdrl_logdet fpdrl_trace_actor fpdrl_k4 fpdrl_upd2 fpdrl_enc2 fpdrl_autotune0)" >&2
              continue ;;
         esac
-        XLA_FLAGS=$(echo ${XLA_FLAGS:-} $xla) timeout $(python3 -c "print(int(60 * $MINUTES + 25))") python run.py --env ant \
-          --num-envs 2048 --max-minutes "$MINUTES" --total-steps 400000000 --checkpoint-every 0 \
-          --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
-        rm -rf "$OUT"/diag_$v/checkpoints
-        (cd "$OUT" && tar czf diag_$v.tgz diag_$v && rm -rf diag_$v)
+        XLA_FLAGS=$(echo ${XLA_FLAGS:-} $xla) train diag_$v "$MINUTES" - -- --env ant --num-envs 2048 $flags
       done
       [ "${FLOW_COST:-1}" = 0 ] || timeout 150 python -m bench.flow_cost --time --kernels --no-account --batch 8192 \
         --traces hutchinson2 --out "$OUT"/flow_cost.json 2>&1 | grep -v -iE "warn|warp" | tail -12 ;;
@@ -72,15 +86,8 @@ case "${1:-1}" in
       # $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join with
       # python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
-      timeout $(python3 -c "print(int(60 * ${MINUTES:-9} + 25))") python run.py --env "${ENV:-ant}" \
-        --seed "${SEED:-0}" --max-minutes "${MINUTES:-9}" \
-        --total-steps 400000000 --eval-every 1048576 --checkpoint-every 0 --no-checkpoint-buffer \
-        --run-dir "$OUT"/$name ${FLAGS:-} 2>&1 | grep -v -iE "warn|warp" | tail -4
-      # the final checkpoint (no buffer, but the envs' states: up to ~50 MB before compression) in
-      # an archive of its own: one over the 16 MiB a file may bring back loses the policy, not
-      # the curves (unpack both here: python run.py --restore DIR --eval-only)
-      (cd "$OUT" && tar czf ${name}_ckpt.tgz $name/checkpoints && rm -rf $name/checkpoints)
-      (cd "$OUT" && tar czf $name.tgz $name && rm -rf $name) ;;
+      train "$name" "${MINUTES:-9}" ckpt -- --env "${ENV:-ant}" --seed "${SEED:-0}" \
+        --eval-every 1048576 ${FLAGS:-} ;;
   24) # issue 25: what holds the flow back per update on ant after ~8M env steps (its train
       # return plateaus near 2,100 where the SAC mode's climbs on): the ant preset with one of
       # FP-DRL's two networks swapped, each with the card to itself: the Gaussian actor with the
@@ -93,11 +100,7 @@ case "${1:-1}" in
           gaussian_quantile) flags="--actor gaussian --critic quantile"; m=${GQ_MINUTES:-3.5} ;;
           flow_mean) flags="--actor flow --critic mean"; m=${FM_MINUTES:-5} ;;
         esac
-        timeout $(python3 -c "print(int(60 * $m + 25))") python run.py --env ant --num-envs 2048 \
-          --max-minutes "$m" --total-steps 400000000 --eval-every 2097152 --checkpoint-every 0 \
-          --no-checkpoint-buffer --run-dir "$OUT"/diag_$v $flags 2>&1 | grep -v -iE "warn|warp" | tail -4
-        (cd "$OUT" && tar czf diag_${v}_ckpt.tgz diag_$v/checkpoints && rm -rf diag_$v/checkpoints)
-        (cd "$OUT" && tar czf diag_$v.tgz diag_$v && rm -rf diag_$v)
+        train diag_$v "$m" ckpt -- --env ant --num-envs 2048 --eval-every 2097152 $flags
       done ;;
   18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
       # Playground's dmc/CheetahRun (ENVS_V4: any tasks), MINUTES each, their presets (the
