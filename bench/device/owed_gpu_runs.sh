@@ -91,16 +91,36 @@ case "${1:-1}" in
   24) # issue 25: what holds the flow back per update on ant after ~8M env steps (its train
       # return plateaus near 2,100 where the SAC mode's climbs on): the ant preset with one of
       # FP-DRL's two networks swapped, each with the card to itself: the Gaussian actor with the
-      # quantile critic (GQ_MINUTES, 3.5: it runs fast), then the flow actor with the mean critic
-      # (FM_MINUTES, 5); the run dirs come back as $OUT/diag_<variant>.tgz; unpack them here and
+      # quantile critic (GQ_MINUTES, 3: it runs fast), then the flow actor with the mean critic
+      # (FM_MINUTES, 5.5); the run dirs come back as $OUT/diag_<variant>.tgz; unpack them here and
       # set them beside the preset's 8.8-minute run (bench/results/2026-12-21_h200_ant_actor_rows.json)
       # with python -m bench.at_steps diag_* --every 2097152 --keys train_return train_length alpha
       for v in gaussian_quantile flow_mean; do
         case $v in
-          gaussian_quantile) flags="--actor gaussian --critic quantile"; m=${GQ_MINUTES:-3.5} ;;
-          flow_mean) flags="--actor flow --critic mean"; m=${FM_MINUTES:-5} ;;
+          # the actor on all 8192 rows, as in the SAC mode's reference run (H100, 2026-12-21)
+          gaussian_quantile) flags="--actor gaussian --critic quantile --actor-batch-size 8192"
+            m=${GQ_MINUTES:-3} ;;
+          flow_mean) flags="--actor flow --critic mean"; m=${FM_MINUTES:-5.5} ;;
         esac
         train diag_$v "$m" ckpt -- --env ant --num-envs 2048 --eval-every 2097152 $flags
+      done ;;
+  25) # issue 25: levers on the flow's per-update plateau (after ~8M env steps), as single runs
+      # at the ant preset, MINUTES (4: ~10-13M env steps) each with the card to itself, two a
+      # call (VARIANTS: any of those below; block 24 says whether to look at the actor or the
+      # critic first); the run dirs come back as $OUT/lever_<variant>.tgz: unpack them here and
+      # set them beside the preset's run at equal env steps with python -m bench.at_steps
+      for v in ${VARIANTS:-critic_ln actor_lr1e-3}; do
+        case $v in
+          critic_ln) flags="--critic-layer-norm" ;;  # FastTD3's critics
+          critic_lr1e-3) flags="--critic-lr 1e-3" ;;
+          actor_lr1e-3) flags="--actor-lr 1e-3" ;;  # the known-critic probe's lever
+          lrs1e-3) flags="--actor-lr 1e-3 --critic-lr 1e-3" ;;
+          target_logdet) flags="--trace logdet" ;;  # the exact density in the target too
+          quantiles16) flags="--num-quantiles 16" ;;
+          gamma0.97) flags="--gamma 0.97" ;;
+          *) echo "block 25: unknown variant $v"; continue ;;
+        esac
+        train lever_$v "${MINUTES:-4}" - -- --env ant --num-envs 2048 --eval-every 2097152 $flags
       done ;;
   18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
       # Playground's dmc/CheetahRun (ENVS_V4: any tasks), MINUTES each, their presets (the
