@@ -118,6 +118,9 @@ case "${1:-1}" in
           target_logdet) flags="--trace logdet" ;;  # the exact density in the target too
           quantiles16) flags="--num-quantiles 16" ;;
           gamma0.97) flags="--gamma 0.97" ;;
+          # cost levers (compare by wall-clock too: python -m fpdrl_mjx.report lever_* --at-minutes 4)
+          layers1) flags="--num-layers 1" ;;  # one Transformer block: ~half the flow's work
+          batch4096) flags="--batch-size 4096" ;;  # half the target's rows
           *) echo "block 25: unknown variant $v"; continue ;;
         esac
         train lever_$v "${MINUTES:-4}" - -- --env ant --num-envs 2048 --eval-every 2097152 $flags
