@@ -95,7 +95,8 @@ case "${1:-1}" in
       # (FM_MINUTES, 5.5); the run dirs come back as $OUT/diag_<variant>.tgz; unpack them here and
       # set them beside the preset's 8.8-minute run (bench/results/2026-12-21_h200_ant_actor_rows.json)
       # with python -m bench.at_steps diag_* --every 2097152 --keys train_return train_length alpha
-      for v in gaussian_quantile flow_mean; do
+      # (VARIANTS: one of the two)
+      for v in ${VARIANTS:-gaussian_quantile flow_mean}; do
         case $v in
           # the actor on all 8192 rows, as in the SAC mode's reference run (H100, 2026-12-21)
           gaussian_quantile) flags="--actor gaussian --critic quantile --actor-batch-size 8192"
