@@ -136,9 +136,12 @@ def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
 
     log_alpha = jnp.log(jnp.float32(ALPHA if not auto else a.init_alpha))
     opt_state, alpha_state = opt.init(params), alpha_opt.init(log_alpha)
-    key, curve, alphas, fit = jax.random.PRNGKey(a.seed + 1), {}, {}, {}
+    key, curve, alphas, fit, folds = jax.random.PRNGKey(a.seed + 1), {}, {}, {}, {}
     s_held = jax.random.normal(jax.random.PRNGKey(5), (4096, obs_dim))  # states not trained on
     sample = jax.jit(actor.sample)
+    # the flow's fraction of Euler steps with det(I + dt J) <= 0 on held-out states: where a
+    # map folds, the exact log|det| is not its density (it overstates the entropy)
+    fold = jax.jit(actor.fold_fraction) if actor.fold_fraction is not None else None
     t0 = time.perf_counter()
     for i in range(1, a.steps + 1):
         key, k = jax.random.split(key)
@@ -148,6 +151,8 @@ def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
         if i in a.marks or i == a.steps:
             curve[i], alphas[i] = float(value), float(alpha)
             fit[i] = -float(jnp.mean(q(s_held, sample(params, s_held, jax.random.PRNGKey(6))[0])))
+            if fold is not None:
+                folds[i] = float(jnp.mean(fold(params, s_held, jax.random.PRNGKey(6))))
     wall = time.perf_counter() - t0
     s = s_held
     act, logp = sample(params, s, jax.random.PRNGKey(6))
@@ -156,7 +161,7 @@ def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
     h_used, h_true = -float(jnp.mean(logp)), -float(jnp.mean(logp_true))
     neg_q = -float(jnp.mean(q(s, act)))
     return {"variant": spec, "d": d, "loss": curve, "alpha": alphas, "fit": fit, "neg_q": neg_q,
-            "wall_s": wall, "entropy_used": h_used, "entropy_true": h_true,
+            "wall_s": wall, "entropy_used": h_used, "entropy_true": h_true, "folds": folds,
             "loss_true": neg_q - ALPHA * h_true}  # fmt: skip
 
 
@@ -189,7 +194,8 @@ def main() -> int:
             rows.append(probe(v, d, a))
             r = rows[-1]
             print(f"d={d} {v}: loss {r['loss']}  fit {r['fit']}  H used {r['entropy_used']:.2f} "
-                  f"true {r['entropy_true']:.2f}  ({r['wall_s']:.0f} s)", flush=True)  # fmt: skip
+                  f"true {r['entropy_true']:.2f}  folds {r['folds']}  ({r['wall_s']:.0f} s)",
+                  flush=True)  # fmt: skip
             a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows}))
     a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows}, indent=1))
     marks = sorted(rows[0]["loss"], key=int)
