@@ -33,12 +33,19 @@ os.environ.setdefault("FPDRL_MJX_CACHE", SESSION_CACHE)
 # programs bit for bit are marked `bitwise` and keep the fusion emitters (the classic ones round
 # two programs of the same maths differently where their fusions differ). Set per test before its
 # fixtures (`pytest_runtest_setup`): in this process through JAX's config and its compile
-# options, in the run.py processes a test starts through the environment.
+# options, in the run.py processes a test starts through the environment. The `optimized` tests'
+# programs get LLVM's -O1 instead of its default -O2 (XLA's HLO passes and emitters are a user's
+# run's): on this CPU the learning runs compile ~15% faster and run as fast (FP-DRL's
+# inverted_pendulum test 74.5 s against 85.6; DACER's and SAC-Flow's 57 against 61 and 31
+# against 34), so their time goes down ~10%.
 UNOPTIMIZED_ENV = "JAX_DISABLE_MOST_OPTIMIZATIONS"
 CLASSIC_EMITTERS_OPTION = ("xla_cpu_use_fusion_emitters", False)
 CLASSIC_EMITTERS_FLAG = "--{}={}".format(*CLASSIC_EMITTERS_OPTION).lower()  # the same, as a flag
+OPTIMIZED_LLVM_LEVEL = 1
+OPTIMIZED_LLVM_FLAG = f"--xla_backend_optimization_level={OPTIMIZED_LLVM_LEVEL}"
 BASE_XLA_FLAGS = os.environ.get("XLA_FLAGS", "")
 _classic_emitters = False  # this test's programs use the classic emitters
+_optimized = False  # this test's programs are optimised (LLVM at OPTIMIZED_LLVM_LEVEL)
 warnings.filterwarnings("ignore", message=".*Brax System, piplines and environments.*")
 
 
@@ -59,6 +66,9 @@ def _compile_options_follow_the_test() -> None:
         options = build(*args, **kwargs)
         if _classic_emitters:
             options.env_option_overrides = [*options.env_option_overrides, CLASSIC_EMITTERS_OPTION]
+        if _optimized:
+            debug = options.executable_build_options.debug_options
+            debug.xla_backend_optimization_level = OPTIMIZED_LLVM_LEVEL
         return options
 
     compiler.get_compile_options = get_compile_options
@@ -71,11 +81,16 @@ _compile_options_follow_the_test()
 def pytest_runtest_setup(item):
     import jax
 
-    global _classic_emitters
+    global _classic_emitters, _optimized
     fast_compile = item.get_closest_marker("optimized") is None
     _classic_emitters = fast_compile and item.get_closest_marker("bitwise") is None
+    _optimized = not fast_compile
     os.environ[UNOPTIMIZED_ENV] = "1" if fast_compile else "0"
-    flags = f"{BASE_XLA_FLAGS} {CLASSIC_EMITTERS_FLAG}" if _classic_emitters else BASE_XLA_FLAGS
+    flags = BASE_XLA_FLAGS
+    if _classic_emitters:
+        flags = f"{flags} {CLASSIC_EMITTERS_FLAG}"
+    elif _optimized:
+        flags = f"{flags} {OPTIMIZED_LLVM_FLAG}"
     os.environ["XLA_FLAGS"] = flags.strip()
     jax.config.update("jax_disable_most_optimizations", fast_compile)
 

@@ -107,8 +107,8 @@ def test_learns_inverted_pendulum(tmp_path):
     """`--preset smoke` (a small velocity Transformer, the logdet density) for its first 2400 env
     steps: the eval at 400, before learning starts, is the same seed's untrained policy (the
     near-identity flow's mode: about the zero action, which scores 16-37 here); the last two
-    evals must average three times that, and above 45. Seed 0 on this CPU: 16.0, then 26.0 /
-    52.8 / 77.0 / 68.2 / 61.0 (and 50.8 / 54.2 / 57.0 / 63.2 to 4000 steps)."""
+    evals must average three times that, and above 45. Seed 0 on this CPU, as the suite compiles
+    it: 16.0, then 26.0 / 52.8 / 81.8 / 68.2 / 55.0."""
     smoke = preset_for("inverted_pendulum", "smoke")
     cfg = dataclasses.replace(
         Config(),
