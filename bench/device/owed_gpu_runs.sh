@@ -110,17 +110,20 @@ case "${1:-1}" in
       # call (VARIANTS: any of those below; block 24 says whether to look at the actor or the
       # critic first); the run dirs come back as $OUT/lever_<variant>.tgz: unpack them here and
       # set them beside the preset's run at equal env steps with python -m bench.at_steps
-      for v in ${VARIANTS:-critic_ln actor_lr1e-3}; do
+      for v in ${VARIANTS:-layers1 target_entropy-12}; do
         case $v in
           critic_ln) flags="--critic-layer-norm" ;;  # FastTD3's critics
           critic_lr1e-3) flags="--critic-lr 1e-3" ;;
-          actor_lr1e-3) flags="--actor-lr 1e-3" ;;  # the known-critic probe's lever
+          actor_lr1e-3) flags="--actor-lr 1e-3" ;;  # the known-critic probe fits faster, but folds
           lrs1e-3) flags="--actor-lr 1e-3 --critic-lr 1e-3" ;;
           target_logdet) flags="--trace logdet" ;;  # the exact density in the target too
           quantiles16) flags="--num-quantiles 16" ;;
           gamma0.97) flags="--gamma 0.97" ;;
+          # both learners pin their entropy at the target (-8) from ~6M env steps, where their
+          # train returns flatten, and the temperature then rises to hold it there
+          target_entropy-12) flags="--target-entropy -12" ;;
           # cost levers (compare by wall-clock too: python -m fpdrl_mjx.report lever_* --at-minutes 4)
-          layers1) flags="--num-layers 1" ;;  # one Transformer block: ~half the flow's work
+          layers1) flags="--num-layers 1" ;;  # one Transformer block: ~a third of the flow's FLOPs
           batch4096) flags="--batch-size 4096" ;;  # half the target's rows
           *) echo "block 25: unknown variant $v"; continue ;;
         esac
