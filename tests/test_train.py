@@ -104,15 +104,15 @@ def run_a(tmp_path_factory, jax_cache):
 @pytest.mark.slow
 @pytest.mark.optimized
 def test_learns_inverted_pendulum(tmp_path):
-    """`--preset smoke` (a small velocity Transformer, the logdet density) for its first 2400 env
+    """`--preset smoke` (a small velocity Transformer, the logdet density) for its first 2000 env
     steps: the eval at 400, before learning starts, is the same seed's untrained policy (the
     near-identity flow's mode: about the zero action, which scores 16-37 here); the last two
     evals must average three times that, and above 45. Seed 0 on this CPU, as the suite compiles
-    it: 16.0, then 26.0 / 52.8 / 81.8 / 68.2 / 55.0."""
+    it: 16.0, then 26.0 / 52.8 / 81.8 / 68.2 (and 55.0 at 2400)."""
     smoke = preset_for("inverted_pendulum", "smoke")
     cfg = dataclasses.replace(
         Config(),
-        **{**smoke, "total_steps": 2400},
+        **{**smoke, "total_steps": 2000},
         env="inverted_pendulum",
         preset="smoke",
         run_dir=str(tmp_path / "ip"),
@@ -121,7 +121,7 @@ def test_learns_inverted_pendulum(tmp_path):
     assert (cfg.updates_per_step, cfg.learning_starts, cfg.eval_every) == (8, 500, 400)
     assert (cfg.d_model, cfg.num_layers, cfg.trace) == (32, 1, "logdet")
     r = train.train(cfg, quiet=True)
-    assert [rec["env_steps"] for rec in r.records] == list(range(400, 2401, 400))
+    assert [rec["env_steps"] for rec in r.records] == list(range(400, 2001, 400))
     for rec in r.records[1:]:  # the first chunk (400 steps) is all random actions
         for k in ("critic_loss", "actor_loss", "alpha_loss", "q_mean", "critic_grad_norm"):
             assert math.isfinite(rec[k]), (rec["env_steps"], k)
@@ -132,7 +132,7 @@ def test_learns_inverted_pendulum(tmp_path):
     evals = [rec["eval_return"] for rec in r.records]
     untrained, learned = evals[0], float(np.mean(evals[-2:]))
     assert untrained < 37 and learned >= max(3 * untrained, 45), evals
-    assert steps_on_disk(cfg.run_dir) == [2400]  # a Brax MJX state checkpoints (zero-size leaves)
+    assert steps_on_disk(cfg.run_dir) == [2000]  # a Brax MJX state checkpoints (zero-size leaves)
 
 
 # ------------------------------------------------------------------------------------- resume

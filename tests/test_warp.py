@@ -1,7 +1,10 @@
 """MJX's Warp implementation (--physics warp), on the CPU: physics against MuJoCo's C code, and
 the env inside the compiled training loop (auto-reset, one trace, per-env state only).
 
-Warp compiles its kernels for the CPU on first use (~20 s, cached in ~/.cache/warp)."""
+Warp compiles its kernels for the CPU on first use (cached in ~/.cache/warp); here at -O0, as the
+suite's JAX programs are (tests/conftest.py): the same kernels, their compile on a clean machine
+31 s against 43 s at Warp's default -O2 (the ant test, this 2-core CPU), their run no slower at
+these sizes."""
 
 import dataclasses
 
@@ -16,6 +19,10 @@ from envs.warp_pipeline import WARP_KEEPS, task_model, warp_has_cuda, warp_insta
 from fpdrl_mjx.config import Config
 
 pytestmark = pytest.mark.skipif(not warp_installed(), reason="warp-lang is not installed")
+if warp_installed():
+    import warp
+
+    warp.config.optimization_level = 0
 
 N = 4
 
