@@ -35,9 +35,8 @@ os.environ.setdefault("FPDRL_MJX_CACHE", SESSION_CACHE)
 # fixtures (`pytest_runtest_setup`): in this process through JAX's config and its compile
 # options, in the run.py processes a test starts through the environment. The `optimized` tests'
 # programs get LLVM's -O1 instead of its default -O2 (XLA's HLO passes and emitters are a user's
-# run's): on this CPU the learning runs compile ~15% faster and run as fast (FP-DRL's
-# inverted_pendulum test 74.5 s against 85.6; DACER's and SAC-Flow's 57 against 61 and 31
-# against 34), so their time goes down ~10%.
+# run's): they compile faster and run as fast, ~10% off the learning runs' time on a 2-core CPU
+# (BENCHMARKS.md, the CPU section on the suite at LLVM -O1).
 UNOPTIMIZED_ENV = "JAX_DISABLE_MOST_OPTIMIZATIONS"
 CLASSIC_EMITTERS_OPTION = ("xla_cpu_use_fusion_emitters", False)
 CLASSIC_EMITTERS_FLAG = "--{}={}".format(*CLASSIC_EMITTERS_OPTION).lower()  # the same, as a flag

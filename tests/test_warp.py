@@ -1,10 +1,10 @@
 """MJX's Warp implementation (--physics warp), on the CPU: physics against MuJoCo's C code, and
 the env inside the compiled training loop (auto-reset, one trace, per-env state only).
 
-Warp compiles its kernels for the CPU on first use (cached in ~/.cache/warp); here at -O0, as the
-suite's JAX programs are (tests/conftest.py): the same kernels, their compile on a clean machine
-31 s against 43 s at Warp's default -O2 (the ant test, this 2-core CPU), their run no slower at
-these sizes."""
+Warp compiles its kernels for the CPU on first use (cached in ~/.cache/warp); here at -O0, for
+the reason most of the suite's JAX programs compile unoptimised (tests/conftest.py): the same
+kernels, their compile on a clean machine ~12 s shorter than at Warp's default -O2 (the ant
+test), their run no slower at these sizes. Only this file runs Warp's kernels."""
 
 import dataclasses
 
