@@ -122,6 +122,8 @@ case "${1:-1}" in
           # both learners pin their entropy at the target (-8) from ~6M env steps, where their
           # train returns flatten, and the temperature then rises to hold it there
           target_entropy-12) flags="--target-entropy -12" ;;
+          # the other way: FastSAC's default target is 0 (a wider policy, more exploration)
+          target_entropy-4) flags="--target-entropy -4" ;;
           # cost levers (compare by wall-clock too: python -m fpdrl_mjx.report lever_* --at-minutes 4)
           layers1) flags="--num-layers 1" ;;  # one Transformer block: ~a third of the flow's FLOPs
           batch4096) flags="--batch-size 4096" ;;  # half the target's rows
