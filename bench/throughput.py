@@ -19,7 +19,7 @@ import tempfile
 import time
 
 from bench import ROOT
-from fpdrl_mjx.presets import FLOW_AT_SCALE  # plain data: no JAX loaded
+from fpdrl_mjx.presets import CRITIC_AT_SCALE, FLOW_AT_SCALE  # plain data: no JAX loaded
 
 
 def _peak_gb() -> float | None:
@@ -61,7 +61,8 @@ def run_ours(
     """Our trainer; `variants` > 1 sweeps tau over that many values (one program, `variants`
     members): env-steps/s then counts every member's steps, chunk_s is a chunk's wall-clock.
     `regime`: Config fields that spend fewer flow passes per critic update (policy_delay,
-    actor_batch_size) or change the flow's work (flow_steps, actor_log_prob)."""
+    actor_batch_size), change the flow's work (flow_steps, num_layers, actor_log_prob) or the
+    critics (critic_layer_norm)."""
     import dataclasses
 
     from fpdrl_mjx.train import train
@@ -154,9 +155,12 @@ VARIANTS = {
     "fpdrl_actor_quarter": lambda a: run_ours(
         a, "flow", "quantile", actor_batch_size=a.batch_size // 4
     ),
-    # the ant preset's flow settings (presets.FLOW_AT_SCALE: K = 2, the exact density on 512
-    # actor rows, hutchinson2 in the target), at this script's Brax SAC widths
-    "fpdrl_ant_preset": lambda a: run_ours(a, "flow", "quantile", **FLOW_AT_SCALE),
+    # the ant preset's flow and critic settings (presets.FLOW_AT_SCALE: K = 2, one block, the
+    # exact density on 512 actor rows, hutchinson2 in the target; CRITIC_AT_SCALE: LayerNorm),
+    # at this script's Brax SAC widths
+    "fpdrl_ant_preset": lambda a: run_ours(
+        a, "flow", "quantile", **FLOW_AT_SCALE, **CRITIC_AT_SCALE
+    ),
     "brax_sac": run_brax_sac,
 }
 

@@ -25,21 +25,33 @@ LOCOMOTION: dict[str, Any] = dict(
 # - the exact density (logdet) in the actor's and temperature's losses, on those rows: with a
 #   trace estimate there the flow inflates the estimate, far above its true entropy, and the
 #   temperature follows the estimate down; the critic's target keeps hutchinson2 (with the
-#   paper's trace, `auto`, training collapsed on ant).
-# `--preset paper` gives the paper's K = 4, trace and whole batch.
+#   paper's trace, `auto`, training collapsed on ant);
+# - one Transformer block in the velocity field, not two: a third of the flow's FLOPs, 1.7x the
+#   updates/s on ant, and the same train return per env step.
+# `--preset paper` gives the paper's K = 4, trace and whole batch, and two blocks.
 FLOW_AT_SCALE: dict[str, Any] = dict(
-    trace="hutchinson2", actor_batch_size=512, flow_steps=2, actor_log_prob="exact"
+    trace="hutchinson2", actor_batch_size=512, flow_steps=2, actor_log_prob="exact", num_layers=1
 )
+# The critics' LayerNorm (FastTD3's and FastSAC's critics): on ant it lifts the train return per
+# env step past the plateau the flow reaches without it (near 2,100 from ~8M env steps on).
+CRITIC_AT_SCALE: dict[str, Any] = dict(critic_layer_norm=True)
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "ant": {**LOCOMOTION, **FLOW_AT_SCALE},
+    "ant": {**LOCOMOTION, **FLOW_AT_SCALE, **CRITIC_AT_SCALE},
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,
     "walker2d": LOCOMOTION,
-    # humanoid (d = 17) takes ant's flow settings, unmeasured on it: by bench.flow_cost's account
-    # ~43 GFLOP of flow per update against ~141 with K = 4, `auto` (Hutchinson at d > 6) and
-    # the actor on the whole batch, and the same gaming where an estimate is in the actor's loss
-    "humanoid": {**LOCOMOTION, **FLOW_AT_SCALE, "total_steps": 20_185_088, "reward_scale": 0.1},
+    # humanoid (d = 17) takes ant's flow and critic settings, unmeasured on it: by
+    # bench.flow_cost's account the flow's FLOPs per update fall more than 3x against K = 4,
+    # `auto` (Hutchinson at d > 6) and the actor on the whole batch, and the same gaming where an
+    # estimate is in the actor's loss
+    "humanoid": {
+        **LOCOMOTION,
+        **FLOW_AT_SCALE,
+        **CRITIC_AT_SCALE,
+        "total_steps": 20_185_088,
+        "reward_scale": 0.1,
+    },
     "HalfCheetah-v4": LOCOMOTION,
     "Hopper-v4": LOCOMOTION,
     "Walker2d-v4": LOCOMOTION,
@@ -132,6 +144,7 @@ PAPER: dict[str, Any] = dict(
     critic_layer_norm=False,
     num_quantiles=32,
     flow_steps=4,
+    num_layers=2,  # the velocity Transformer's default (the paper does not give its size)
     trace="auto",  # exact trace up to 6 action dims, Hutchinson above
     actor_log_prob="trace",
     reward_scale=1.0,

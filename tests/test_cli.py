@@ -274,10 +274,12 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     # the preset is a default like any other: a flag given on the command line wins
     assert cli.parse(["--env", "ant"])[0].trace == "hutchinson2"
     assert cli.parse(["--env", "ant", "--trace", "auto"])[0].trace == "auto"
-    # humanoid takes ant's flow settings (presets.FLOW_AT_SCALE), over its own scale
+    # humanoid takes ant's flow and critic settings (presets.FLOW_AT_SCALE, CRITIC_AT_SCALE), over
+    # its own scale
     humanoid = cli.parse(["--env", "humanoid"])[0]
     assert (humanoid.trace, humanoid.actor_log_prob) == ("hutchinson2", "exact")
     assert (humanoid.flow_steps, humanoid.actor_batch_size) == (2, 512)
+    assert (humanoid.num_layers, humanoid.critic_layer_norm) == (1, True)
     assert (humanoid.reward_scale, humanoid.total_steps) == (0.1, 20_185_088)
     assert cli.parse(["--env", "halfcheetah"])[0].trace == "auto"  # not measured there: the paper's
     # --preset paper: the env's scale, the paper's (and standard SAC's) values
@@ -293,6 +295,11 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert (ant.actor_batch_size, paper.actor_batch_size) == (512, None)
     assert (ant.flow_steps, ant.actor_log_prob) == (2, "exact")
     assert (paper.flow_steps, paper.actor_log_prob) == (4, "trace")
+    # one Transformer block and LayerNorm critics at ant's scale; two blocks, plain critics in paper
+    assert (ant.num_layers, ant.critic_layer_norm) == (1, True)
+    assert paper.num_layers == 2
+    assert cli.parse(["--env", "ant", "--num-layers", "2"])[0].num_layers == 2
+    assert not cli.parse(["--env", "ant", "--no-critic-layer-norm"])[0].critic_layer_norm
 
 
 def test_ant_presets_exact_density_is_dropped_where_the_run_has_no_flow_log_prob():

@@ -80,9 +80,9 @@ case "${1:-1}" in
       # with the card to itself, MINUTES (9: the longest a call allows) with the compile
       # included; three calls (SEED=0, 1, 2), then Brax PPO on the same card for as long (block
       # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000). FLAGS: more flags, TAG: a name for
-      # them (humanoid takes ant's flow settings unmeasured; against its preset before them:
-      # TAG=before FLAGS="--actor-batch-size 8192 --flow-steps 4 --trace auto --actor-log-prob
-      # trace"). An eval every 1M env steps (~1.5 s each); the run dir comes back as
+      # them (humanoid takes ant's flow and critic settings unmeasured; against its preset
+      # before them: TAG=before FLAGS="--actor-batch-size 8192 --flow-steps 4 --trace auto
+      # --actor-log-prob trace --num-layers 2 --no-critic-layer-norm"). An eval every 1M env steps (~1.5 s each); the run dir comes back as
       # $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join with
       # python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
@@ -105,27 +105,29 @@ case "${1:-1}" in
         esac
         train diag_$v "$m" ckpt -- --env ant --num-envs 2048 --eval-every 2097152 $flags
       done ;;
-  25) # issue 25: levers on the flow's per-update plateau (after ~8M env steps), as single runs
-      # at the ant preset, MINUTES (4: ~10-13M env steps) each with the card to itself, two a
-      # call (VARIANTS: any of those below; block 24 says whether to look at the actor or the
-      # critic first); the run dirs come back as $OUT/lever_<variant>.tgz: unpack them here and
-      # set them beside the preset's run at equal env steps with python -m bench.at_steps
-      for v in ${VARIANTS:-layers1 target_entropy-12}; do
+  25) # issue 25: levers on the ant preset (one Transformer block, LayerNorm critics), as single
+      # runs, MINUTES (4: ~15-17M env steps) each with the card to itself, two a call (VARIANTS:
+      # any of those below); the run dirs come back as $OUT/lever_<variant>.tgz: unpack them here
+      # and set them beside the preset's run at equal env steps with python -m bench.at_steps
+      for v in ${VARIANTS:-gamma0.97 tau0.1}; do
         case $v in
-          critic_ln) flags="--critic-layer-norm" ;;  # FastTD3's critics
+          # FastSAC's regime: gamma 0.97, tau 0.125, 768-wide critics
+          gamma0.97) flags="--gamma 0.97" ;;
+          tau0.1) flags="--tau 0.1" ;;
+          critic512) flags="--critic-hidden 512 512 512" ;;
           critic_lr1e-3) flags="--critic-lr 1e-3" ;;
           actor_lr1e-3) flags="--actor-lr 1e-3" ;;  # the known-critic probe fits faster, but folds
           lrs1e-3) flags="--actor-lr 1e-3 --critic-lr 1e-3" ;;
           target_logdet) flags="--trace logdet" ;;  # the exact density in the target too
           quantiles16) flags="--num-quantiles 16" ;;
-          gamma0.97) flags="--gamma 0.97" ;;
-          # both learners pin their entropy at the target (-8) from ~6M env steps, where their
-          # train returns flatten, and the temperature then rises to hold it there
+          # the entropy target, both ways (at two blocks and plain critics neither moved the
+          # plateau per env step)
           target_entropy-12) flags="--target-entropy -12" ;;
-          # the other way: FastSAC's default target is 0 (a wider policy, more exploration)
           target_entropy-4) flags="--target-entropy -4" ;;
+          # the preset's choices undone: two blocks, plain critics
+          layers2) flags="--num-layers 2" ;;
+          critic_plain) flags="--no-critic-layer-norm" ;;
           # cost levers (compare by wall-clock too: python -m fpdrl_mjx.report lever_* --at-minutes 4)
-          layers1) flags="--num-layers 1" ;;  # one Transformer block: ~a third of the flow's FLOPs
           batch4096) flags="--batch-size 4096" ;;  # half the target's rows
           *) echo "block 25: unknown variant $v"; continue ;;
         esac
