@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     from fpdrl_mjx.checkpoint import CheckpointError
     from fpdrl_mjx.config import ConfigError
-    from fpdrl_mjx.train import Diverged
+    from fpdrl_mjx.records import Diverged
 
     try:
         if "--deterministic" in argv:

@@ -10,12 +10,19 @@ from typing import Any
 import jax
 import numpy as np
 
-from fpdrl_mjx import __version__, parallel, rundir, sweep
+from fpdrl_mjx import __version__, parallel, rundir
 from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.compiling import EvalProgram, compile_chunks
 from fpdrl_mjx.config import Config, ConfigError, RunControl
 from fpdrl_mjx.metrics import MetricsWriter
 from fpdrl_mjx.progress import Progress, log_line
+from fpdrl_mjx.records import (
+    check_finite,
+    chunk_records,
+    entropy_gap_note,
+    peak_memory_gb,
+    progress_info,
+)
 from fpdrl_mjx.schedule import Schedule, StopFlag
 from fpdrl_mjx.setup import (
     Setup,
@@ -29,19 +36,6 @@ from fpdrl_mjx.setup import (
     run_eval,
     setup,
 )
-from fpdrl_mjx.update import UPDATE_KEYS
-
-# Metrics that measure time, not learning: they differ between otherwise identical runs.
-TIMING_KEYS = (
-    "wall_time_s", "env_steps_per_s", "updates_per_s", "eval_time_s", "compile_s", "peak_memory_gb",
-)  # fmt: skip
-
-PROGRESS_KEYS = ("env_steps_per_s", "updates_per_s", "eval_return", "train_return", "alpha")
-ENTROPY_GAP_NATS = 5.0  # the gap between `entropy` and `entropy_true` that gets a note
-
-
-class Diverged(RuntimeError):
-    """Training produced a non-finite loss or gradient (exit status 3)."""
 
 
 @dataclass
@@ -230,96 +224,3 @@ def start_notes(cfg: Config) -> list[str]:
                 "steps, --log-every): it happens at every chunk's end"
             )
     return notes
-
-
-def member_keys(cfg: Config) -> list[dict[str, Any]]:
-    """What tells each member's records apart: its 'seed' (with several seeds or a sweep) and
-    its 'variant' (with a sweep: the swept values), none for a plain run."""
-    if cfg.num_members() == 1 and not cfg.sweep:
-        return [{}]
-    return [
-        {"seed": seed, **({"variant": variant} if cfg.sweep else {})}
-        for _, variant, seed in sweep.members(cfg)
-    ]
-
-
-def chunk_records(
-    cfg: Config, ms: list[dict[str, float]], env_steps: int, iters: int, dt: float, wall: float
-) -> list[dict[str, Any]]:
-    """One metrics record per member for a chunk of `iters` vectorised steps that took `dt` s."""
-    mem = peak_memory_gb()
-    return [
-        {
-            "env_steps": env_steps,
-            **keys,
-            "wall_time_s": wall,
-            "env_steps_per_s": iters * cfg.num_envs * cfg.num_members() / dt,
-            "updates_per_s": m["learning_iters"] * cfg.updates_per_step / dt,
-            **({} if mem is None else {"peak_memory_gb": mem}),  # device 0, so far
-            **{k: v for k, v in m.items() if k != "learning_iters"},
-        }
-        for keys, m in zip(member_keys(cfg), ms, strict=True)
-    ]
-
-
-def progress_info(cfg: Config, shown: dict[str, Any], records: list[dict]) -> dict[str, Any]:
-    """The progress line's numbers: the members' mean; with a sweep, also its size and the best
-    and worst variant by latest eval (each variant's mean over its seeds)."""
-    info = {k: shown.get(k) for k in PROGRESS_KEYS}
-    if cfg.sweep:
-        by_variant: dict[str, list[float]] = {}
-        for r in records:
-            if r.get("eval_return") is not None:
-                by_variant.setdefault(sweep.label(r["variant"]), []).append(r["eval_return"])
-        means = {k: float(np.mean(v)) for k, v in by_variant.items()}
-        info["variants"] = len(sweep.variants(cfg))
-        if means:
-            best, worst = max(means, key=means.get), min(means, key=means.get)
-            info.update(eval_best=(best, means[best]), eval_worst=(worst, means[worst]))
-    return info
-
-
-def check_finite(cfg: Config, ms: list[dict[str, float]], env_steps: int) -> None:
-    for keys, m in zip(member_keys(cfg), ms, strict=True):
-        if m["finite"] < 1.0:
-            bad = [k for k in UPDATE_KEYS if not np.isfinite(m.get(k, 0.0))]
-            who = [f"seed {keys['seed']}"] if "seed" in keys else []
-            who += [f"variant {sweep.label(keys['variant'])}"] if "variant" in keys else []
-            raise Diverged(
-                f"training diverged: non-finite {', '.join(bad) or 'gradient'} in the chunk "
-                f"ending at env step {env_steps}"
-                + (f" ({', '.join(who)})" if who else "")
-                + "; the last checkpoint is kept"
-            )
-
-
-def entropy_gap_note(record: dict[str, Any]) -> str | None:
-    """A one-line note when an entropy estimate the update uses and the sampler's true entropy
-    (both in a chunk's record) differ by more than ENTROPY_GAP_NATS, else None: first the losses'
-    (`entropy`: the temperature follows it, so such a gap means it no longer holds the policy's
-    real entropy), then the critic target's (`entropy_estimate`, logged where it is `--trace`'s
-    estimate: its soft values carry alpha times the gap). docs/logprob.md."""
-    h_true = record.get("entropy_true")
-    for key, what, remedy in (
-        ("entropy", "the entropy the losses use",
-         "the temperature follows the former, --actor-log-prob exact (or --trace logdet) makes "
-         "them one"),
-        ("entropy_estimate", "the critic target's entropy estimate (--trace)",
-         "the target's soft values carry alpha times the gap, --trace logdet makes them one"),
-    ):  # fmt: skip
-        h = record.get(key)
-        if h is None or h_true is None or not (np.isfinite(h) and np.isfinite(h_true)):
-            continue
-        if abs(h - h_true) > ENTROPY_GAP_NATS:
-            side = "above" if h > h_true else "below"
-            return (
-                f"note: {what} ({h:.1f} nats) is {abs(h - h_true):.1f} nats {side} the "
-                f"policy's true entropy ({h_true:.1f}); {remedy} (docs/logprob.md)"
-            )
-    return None
-
-
-def peak_memory_gb() -> float | None:
-    stats = jax.devices()[0].memory_stats() or {}
-    peak = stats.get("peak_bytes_in_use")
-    return None if peak is None else peak / 2**30

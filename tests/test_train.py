@@ -33,6 +33,7 @@ from fpdrl_mjx.checkpoint import TMP_SUFFIX, Checkpointer
 from fpdrl_mjx.config import Config, RunControl, flag
 from fpdrl_mjx.metrics import read_metrics
 from fpdrl_mjx.presets import preset_for
+from fpdrl_mjx.records import TIMING_KEYS, Diverged, entropy_gap_note
 
 REPO = Path(__file__).resolve().parents[1]
 CHUNK = TINY["log_every"]  # env steps of one chunk: 4 envs x 16 iterations
@@ -72,7 +73,7 @@ def steps_on_disk(run_dir: Path | str) -> list[int]:
 
 
 def without_timing(records: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k not in train.TIMING_KEYS} for r in records]
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in records]
 
 
 def assert_trees_equal(a, b) -> None:
@@ -140,25 +141,25 @@ def test_learns_inverted_pendulum(tmp_path):
 
 def test_entropy_gap_note():
     # Silent while the estimate and the true entropy agree, or before there is one (nan).
-    assert train.entropy_gap_note({"entropy": 1.5, "entropy_true": -3.4}) is None
-    assert train.entropy_gap_note({"entropy": float("nan"), "entropy_true": 1.0}) is None
-    assert train.entropy_gap_note({"alpha": 0.1}) is None
-    note = train.entropy_gap_note({"entropy": 11.9, "entropy_true": -18.3})  # ant, H200
+    assert entropy_gap_note({"entropy": 1.5, "entropy_true": -3.4}) is None
+    assert entropy_gap_note({"entropy": float("nan"), "entropy_true": 1.0}) is None
+    assert entropy_gap_note({"alpha": 0.1}) is None
+    note = entropy_gap_note({"entropy": 11.9, "entropy_true": -18.3})  # ant, H200
     assert note is not None and "\n" not in note
     assert "(11.9 nats) is 30.2 nats above the policy's true entropy (-18.3)" in note
     assert "--actor-log-prob exact" in note and "--trace logdet" in note
-    low = train.entropy_gap_note({"entropy": -10.0, "entropy_true": -2.0})
+    low = entropy_gap_note({"entropy": -10.0, "entropy_true": -2.0})
     assert low is not None and "8.0 nats below" in low
     # Under --actor-log-prob exact the losses' entropy is the true one; the target's estimate
     # (entropy_estimate) can still part from it, and gets its own note.
     exact = {"entropy": -8.0, "entropy_true": -8.1}
-    assert train.entropy_gap_note({**exact, "entropy_estimate": -4.0}) is None
-    target = train.entropy_gap_note({**exact, "entropy_estimate": -1.0})
+    assert entropy_gap_note({**exact, "entropy_estimate": -4.0}) is None
+    target = entropy_gap_note({**exact, "entropy_estimate": -1.0})
     assert target is not None and "\n" not in target
     assert "the critic target's entropy estimate (--trace) (-1.0 nats) is 7.1 nats above" in target
     assert "--trace logdet" in target
     gamed = {"entropy": 11.9, "entropy_true": -18.3, "entropy_estimate": 11.9}
-    both = train.entropy_gap_note(gamed)
+    both = entropy_gap_note(gamed)
     assert both is not None and both.startswith("note: the entropy the losses use")
 
 
@@ -308,7 +309,7 @@ def test_divergence_raises_exits_3_and_keeps_the_last_checkpoint(run_a, tmp_path
     with Checkpointer(d) as ckpt:
         ckpt.save(6 * CHUNK, poisoned, config=cfg.to_dict())
 
-    with pytest.raises(train.Diverged) as e:
+    with pytest.raises(Diverged) as e:
         train.train(cfg, RunControl(restore=str(d)), quiet=True)
     msg = str(e.value)
     assert "\n" not in msg and "non-finite critic_loss" in msg, msg
