@@ -121,6 +121,12 @@ def return_by(points: list[dict], minutes: float) -> float | None:
     return max(done) if done else None
 
 
+def ended_before(points: list[dict], minutes: float) -> bool:
+    """Whether the curve stops short of the mark (a run cut by --max-minutes, or a trainer whose
+    steps ran out): its cell there is its best over a shorter run."""
+    return bool(points) and max(q["wall_s"] for q in points) < 60 * minutes
+
+
 def plot(curves: dict[str, list[dict]], out: Path, env: str) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -192,9 +198,16 @@ def main() -> int:
     marks = sorted({m for m in (2, 5, 8, 10) if m < a.minutes} | {a.minutes})
     print(f"\n{a.env}: best eval return reached by each wall-clock mark (minutes)")
     print(f"{'trainer':10} " + " ".join(f"{m:>8g}" for m in marks))
+    short = False
     for name, pts in curves.items():
-        cells = [return_by(pts, m) for m in marks]
-        print(f"{name:10} " + " ".join("       -" if c is None else f"{c:>8.0f}" for c in cells))
+        cells = []
+        for m in marks:
+            c, cut = return_by(pts, m), ended_before(pts, m)
+            short |= cut and c is not None
+            cells.append("       -" if c is None else f"{c:>7.0f}" + ("*" if cut else " "))
+        print(f"{name:10} " + " ".join(cells))
+    if short:
+        print("*: the curve ends before this mark; the cell is its best over its length")
     return 0
 
 

@@ -20,6 +20,8 @@ def test_merge_loads_a_learning_json_and_a_zero_return_counts(tmp_path):
     assert list(curves) == ["brax_ppo"] and len(curves["brax_ppo"]) == 2
     assert L.return_by(curves["brax_ppo"], 2) == 0.0  # 0.0 is a return, None is not
     assert L.return_by(curves["brax_ppo"], 1) is None
+    # its last point is at 90 s: a 2-minute mark is past its end, 1.5 minutes is not
+    assert L.ended_before(curves["brax_ppo"], 2) and not L.ended_before(curves["brax_ppo"], 1.5)
 
 
 @pytest.mark.parametrize(
