@@ -82,19 +82,21 @@ case "${1:-1}" in
       # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000). FLAGS: more flags, TAG: a name for
       # them (humanoid takes ant's flow and critic settings unmeasured; against its preset
       # before them: TAG=before FLAGS="--actor-batch-size 8192 --flow-steps 4 --trace auto
-      # --actor-log-prob trace --num-layers 2 --no-critic-layer-norm"). An eval every 1M env steps (~1.5 s each); the run dir comes back as
+      # --actor-log-prob trace --num-layers 2 --no-critic-layer-norm"). An eval every 1M env
+      # steps (~1.5 s each); the run dir comes back as
       # $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join with
       # python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
       train "$name" "${MINUTES:-9}" ckpt -- --env "${ENV:-ant}" --seed "${SEED:-0}" \
         --eval-every 1048576 ${FLAGS:-} ;;
-  24) # issue 25: what holds the flow back per update on ant after ~8M env steps (its train
-      # return plateaus near 2,100 where the SAC mode's climbs on): the ant preset with one of
+  24) # issue 25: what held the flow back per update on ant after ~8M env steps before the
+      # critics' LayerNorm (its train return plateaued near 2,100): the ant preset with one of
       # FP-DRL's two networks swapped, each with the card to itself: the Gaussian actor with the
       # quantile critic (GQ_MINUTES, 3: it runs fast), then the flow actor with the mean critic
       # (FM_MINUTES, 5.5); the run dirs come back as $OUT/diag_<variant>.tgz; unpack them here and
-      # set them beside the preset's 8.8-minute run (bench/results/2026-12-21_h200_ant_actor_rows.json)
-      # with python -m bench.at_steps diag_* --every 2097152 --keys train_return train_length alpha
+      # set them beside the preset's run (lever_layers1_critic_ln in
+      # bench/results/2026-12-23_h100_ant_levers.json) with
+      # python -m bench.at_steps diag_* --every 2097152 --keys train_return train_length alpha
       # (VARIANTS: one of the two)
       for v in ${VARIANTS:-gaussian_quantile flow_mean}; do
         case $v in
