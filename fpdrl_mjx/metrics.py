@@ -132,11 +132,15 @@ class MetricsWriter:
         self._csv_file = open(self.csv_path, "a", encoding="utf-8", newline="")
         self._csv = self._dict_writer()
 
-        # TensorBoard runs by member, opened at their first record (tensorboardX is imported
-        # then: it pulls in protobuf, which plot/read-only users skip).
+        # TensorBoard runs by member, opened at their first record. tensorboardX (it pulls in
+        # protobuf, which plot/read-only users skip) is imported here, not at the first record:
+        # an import on the main thread while the eval program traces on another stalls on the
+        # GIL at each of its file reads (seconds, where ~0.4 s alone).
         self._tb = tensorboard
         self._tb_runs: dict[str, Any] = {}
         self._tb_purge = resume_step + 1 if (resume and resume_step is not None) else None
+        if tensorboard:
+            import tensorboardX  # noqa: F401
         if tensorboard and not resume:
             self._remove_event_files(self.run_dir / TB_DIR)
 

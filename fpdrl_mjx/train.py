@@ -103,11 +103,12 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     except BaseException:
         ckpt.close()  # else Orbax's threads outlive the failed start
         raise
+    # The writer opens first: its imports would stall behind the eval program's tracing.
+    writer = MetricsWriter(run_dir, resume=resuming, resume_step=start) if primary else None
     # The eval program compiles while the first chunks run.
     eval_fn = EvalProgram(s, state, say) if cfg.eval_episodes > 0 else make_eval_fn(s)
 
     result = Result(state=None, run_dir=run_dir, compile_s=compile_s)
-    writer = MetricsWriter(run_dir, resume=resuming, resume_step=start) if primary else None
     schedule = Schedule.starting_at(cfg, start, t0, control.max_minutes)
     progress = Progress(
         cfg.total_iters() * cfg.num_envs,
