@@ -12,8 +12,10 @@ The trainers can run in separate calls (`--trainers brax_sac`) and be put togeth
     python -m bench.learning --env inverted_pendulum --minutes 1 --ours-flags "--preset smoke" \
         --ppo-envs 16 --sac-envs 8 --out-dir /tmp/learn   # CPU smoke
 
-Brax settings: PPO as Brax's own ant defaults (its training colab: 4096 envs, batch 2048,
-32 minibatches, 4 updates per batch, unroll 5, discount 0.97, reward scaling 10, entropy 1e-2);
+Brax settings: PPO as Brax's own per-task defaults (its training colab; ant: 4096 envs, batch
+2048, 32 minibatches, 4 updates per batch, unroll 5, discount 0.97, reward scaling 10, entropy
+1e-2; humanoid: 2048 envs, batch 1024, 8 updates per batch, unroll 10, reward scaling 0.1,
+entropy 1e-3; another task takes ant's, and says so);
 SAC as the colab's MJX SAC setting (128 envs, batch 512, 64 updates per step, lr 6e-4, discount
 0.997, replay 2^20). Ours: `python run.py --env ENV` with its preset, plus `--ours-flags`.
 """
@@ -31,6 +33,25 @@ from pathlib import Path
 
 from bench import ROOT
 from bench._trainer import refuse_taken, train
+
+# Brax's training colab's PPO settings by task (those this trainer varies; all: 32
+# minibatches, discount 0.97, lr 3e-4, observations normalised, action repeat 1).
+PPO_SETTINGS = {
+    "ant": dict(num_envs=4096, batch_size=2048, num_updates_per_batch=4, unroll_length=5,
+                reward_scaling=10, entropy_cost=1e-2),
+    "humanoid": dict(num_envs=2048, batch_size=1024, num_updates_per_batch=8, unroll_length=10,
+                     reward_scaling=0.1, entropy_cost=1e-3),
+}  # fmt: skip
+
+
+def ppo_settings(env: str, num_envs: int | None) -> dict:
+    """The task's PPO settings (ant's for a task Brax's colab does not list), with --ppo-envs
+    in place of its envs count: the batch shrinks to at most 8 transitions per env."""
+    got = dict(PPO_SETTINGS.get(env, PPO_SETTINGS["ant"]))
+    if num_envs is not None:
+        got["num_envs"] = num_envs
+    got["batch_size"] = min(got["batch_size"], got["num_envs"] * 8)
+    return got
 
 
 def child_brax(algo: str, a: argparse.Namespace) -> None:
@@ -52,11 +73,10 @@ def child_brax(algo: str, a: argparse.Namespace) -> None:
         from brax.training.agents.ppo import train as ppo
 
         ppo.train(
-            environment=env, num_timesteps=a.ppo_steps, num_evals=a.evals, reward_scaling=10,
-            episode_length=1000, normalize_observations=True, action_repeat=1, unroll_length=5,
-            num_minibatches=32, num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4,
-            entropy_cost=1e-2, num_envs=a.ppo_envs, batch_size=min(2048, a.ppo_envs * 8),
-            seed=a.seed, progress_fn=progress,
+            environment=env, num_timesteps=a.ppo_steps, num_evals=a.evals, episode_length=1000,
+            normalize_observations=True, action_repeat=1, num_minibatches=32, discounting=0.97,
+            learning_rate=3e-4, seed=a.seed, progress_fn=progress,
+            **ppo_settings(a.env, a.ppo_envs),
         )  # fmt: skip
     else:
         from brax.training.agents.sac import train as sac
@@ -158,7 +178,7 @@ def main() -> int:
     p.add_argument("--merge", nargs="*", type=Path, default=[],
                    help="learning.json files of earlier calls: their curves join")  # fmt: skip
     p.add_argument("--ours-flags", default="--eval-every 524288")  # an eval: ~2 s on a GPU
-    p.add_argument("--ppo-envs", type=int, default=4096)
+    p.add_argument("--ppo-envs", type=int, default=None, help="default: the task's (ant 4096)")
     p.add_argument("--ppo-steps", type=int, default=100_000_000)
     p.add_argument("--sac-envs", type=int, default=128)
     p.add_argument("--sac-steps", type=int, default=20_000_000)
@@ -171,6 +191,8 @@ def main() -> int:
         return 0
     if "ours" in a.trainers:
         refuse_taken(p, a.out_dir / "ours")
+    if "brax_ppo" in a.trainers and a.env not in PPO_SETTINGS:
+        print(f"note: Brax's colab gives no PPO settings for {a.env}; Brax PPO takes ant's")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     curves = {}

@@ -1,4 +1,4 @@
-"""bench/learning.py's merge of earlier calls' curves: what it accepts and what it refuses."""
+"""bench/learning.py: merging earlier calls' curves (what it takes and refuses); PPO settings."""
 
 import json
 import sys
@@ -50,3 +50,17 @@ def test_merge_refuses_a_trainer_given_twice(tmp_path, monkeypatch, capsys):
         L.main()
     assert e.value.code == 2
     assert f"--merge {b}: brax_ppo given twice" in capsys.readouterr().err
+
+
+def test_ppo_settings_by_task():
+    """Brax's colab settings per task; --ppo-envs replaces the envs count and the batch keeps at
+    most 8 transitions per env (Brax needs batch x minibatches to divide into whole envs)."""
+    ant, hum = L.ppo_settings("ant", None), L.ppo_settings("humanoid", None)
+    assert (ant["num_envs"], ant["batch_size"], ant["reward_scaling"]) == (4096, 2048, 10)
+    assert (hum["num_envs"], hum["batch_size"], hum["unroll_length"]) == (2048, 1024, 10)
+    assert hum["reward_scaling"] == 0.1 and hum["num_updates_per_batch"] == 8
+    assert L.ppo_settings("inverted_pendulum", None) == ant  # a task the colab does not list
+    small = L.ppo_settings("ant", 16)
+    assert (small["num_envs"], small["batch_size"]) == (16, 128)
+    assert small["batch_size"] * 32 % small["num_envs"] == 0
+    assert L.PPO_SETTINGS["ant"]["num_envs"] == 4096  # the table itself is left as it was

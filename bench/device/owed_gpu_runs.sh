@@ -135,6 +135,22 @@ case "${1:-1}" in
         esac
         train lever_$v "${MINUTES:-4}" - -- --env ant --num-envs 2048 --eval-every 2097152 $flags
       done ;;
+  26) # issue 25: the default ant command's cold start (~100 s to its first chunk cold against
+      # ~22 s from the compile cache, the 2026-12-23 goal runs), by XLA setting (AUTOTUNE: GPU
+      # autotune levels, XLA's default 4 first): each compiles cold into a cache folder of its
+      # own with --compile-only (the seconds per program), then trains MINUTES (2) from that
+      # cache with the card to itself: what a lower level costs in updates/s. The run dirs come
+      # back as $OUT/cold_autotune<L>.tgz; python -m fpdrl_mjx.report cold_* --at-minutes 2 and
+      # their records' updates_per_s
+      for level in ${AUTOTUNE:-4 0}; do
+        dir=$(mktemp -d /tmp/xla_cache_XXXX)
+        echo "autotune level $level:"
+        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$level" timeout 240 python run.py \
+          --env ant --num-envs 2048 --compile-only --compile-cache "$dir" 2>&1 \
+          | grep -v -iE "warn|warp" | tail -2
+        XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$level" train cold_autotune$level \
+          "${MINUTES:-2}" - -- --env ant --num-envs 2048 --eval-every 2097152 --compile-cache "$dir"
+      done ;;
   18) # issue 27: FP-DRL on gymnasium's Ant-v4 (111 obs, contact forces; MJX's JAX physics) and
       # Playground's dmc/CheetahRun (ENVS_V4: any tasks), MINUTES each, their presets (the
       # locomotion scale); the run dirs are $OUT/task_<name, / as ->
@@ -212,8 +228,9 @@ case "${1:-1}" in
       # OURS_FLAGS tries other settings for ours (e.g. "--batch-size 2048": the loop is bound by
       # the flow's updates/s, 91 at batch 8192 on an H100, so smaller batches buy more updates)
       # PPO_STEPS: Brax PPO's env steps (its default 100M end at ~5 minutes on an H200);
-      # EVALS: Brax's evaluations over its steps (SAC's first one came at 1.9 minutes)
-      timeout 590 python -m bench.learning --env ant --minutes "${MINUTES:-4}" \
+      # EVALS: Brax's evaluations over its steps (SAC's first one came at 1.9 minutes); ENV: the
+      # task (ant; humanoid: Brax PPO takes its colab's humanoid settings)
+      timeout 590 python -m bench.learning --env "${ENV:-ant}" --minutes "${MINUTES:-4}" \
         --ours-flags "--eval-every 1048576 ${OURS_FLAGS:-}" \
         --ppo-steps "${PPO_STEPS:-100000000}" --evals "${EVALS:-40}" \
         --trainers ${TRAINERS:-ours brax_ppo} --out-dir "$OUT"/learn 2>&1 \
