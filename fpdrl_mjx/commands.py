@@ -13,15 +13,24 @@ import numpy as np
 from fpdrl_mjx import evaluate, sweep
 from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.config import Config, RunControl
-from fpdrl_mjx.setup import auto_warp_note, chunk_lengths, eval_key, make_eval_fn, setup
+from fpdrl_mjx.parallel import replicated
+from fpdrl_mjx.setup import (
+    auto_warp_note,
+    chunk_lengths,
+    eval_key,
+    init_key,
+    make_eval_fn,
+    setup,
+)
 
 
 def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, float]:
     """Compile this config's train_chunk (one program, or two where the run's last chunk is
-    shorter) and eval programs (into JAX's persistent compilation
-    cache, which the caller has pointed somewhere) and return their compile times; no run dir,
-    and no device memory for the state (the programs are lowered for its shapes and layout,
-    which a fresh run and a resume also have: the same programs)."""
+    shorter), eval and init programs (into JAX's persistent compilation cache, which the
+    caller has pointed somewhere) and return their compile times; no run dir, and no device
+    memory for the state (the programs are lowered for its shapes and layout, which a fresh
+    run and a resume also have: the same programs). Init is a fresh run's first program (its
+    cold compile is seconds of a GPU run's start, the physics' reset among it)."""
     s = setup(cfg, control)
     with auto_warp_note(s.auto_warp):
         state = s.abstract_state()
@@ -34,6 +43,11 @@ def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, fl
             actor, ns = state.learner.actor, state.obs_norm
             make_eval_fn(s).lower(actor, ns, eval_key(s.cfg, 0)).compile()
             out["eval_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        key = init_key(s.cfg)  # placed as Setup.init_state places it
+        spec = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=replicated(s.programs.mesh))
+        s.programs.init.lower(spec, s.hyper).compile()
+        out["init_s"] = time.perf_counter() - t
     return out
 
 

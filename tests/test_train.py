@@ -442,21 +442,30 @@ def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(
 ):
     jax_cache = private_jax_cache
 
-    def programs() -> set[str]:  # cache entries of the two programs a run compiles
-        return {p.name for p in jax_cache.iterdir() if p.name.startswith(("jit_train_chunk",
-                                                                          "jit_run"))}  # fmt: skip
+    names = ("jit_train_chunk", "jit_run", "jit_init")
 
-    # the smallest programs (a Gaussian actor, a mean critic), compiled into the private cache
+    def programs() -> set[str]:  # cache entries of the programs a run compiles
+        return {p.name for p in jax_cache.iterdir() if p.name.startswith(names)}
+
+    # the smallest programs (a Gaussian actor, a mean critic), compiled into the private cache,
+    # each kept however briefly it compiled (JAX's default skips programs under 1 s)
     cfg = pcfg(tmp_path / "run", actor="gaussian", critic="mean")
     before = programs()
-    times = commands.compile_only(cfg)
-    filled = programs() - before
-    assert sorted(n.split("-")[0] for n in filled) == ["jit_run", "jit_train_chunk"]
-    assert set(times) == {"train_chunk_s", "eval_s"} and not (tmp_path / "run").exists()
-    train.train(cfg, quiet=True)  # the same config: both programs come from the cache
-    assert programs() == before | filled
+    min_s = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    try:
+        times = commands.compile_only(cfg)
+        filled = programs() - before
+        assert sorted(n.split("-")[0] for n in filled) == ["jit_init", "jit_run", "jit_train_chunk"]
+        assert set(times) == {"train_chunk_s", "eval_s", "init_s"}
+        assert not (tmp_path / "run").exists()
+        train.train(cfg, quiet=True)  # the same config: all three programs come from the cache
+        assert programs() == before | filled
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_s)
     # and from the command line: one line that says what was compiled, and where to
     assert cli.main([*flags(cfg), "--compile-only"]) == 0
     out = capsys.readouterr().out.strip()
-    assert out.startswith("compiled train_chunk in ") and "eval in " in out, out
+    assert out.startswith("compiled train_chunk in ") and ", eval in " in out, out
+    assert ", init in " in out, out
     assert out.endswith(f", into {jax_cache}") and programs() == before | filled
