@@ -29,8 +29,8 @@ def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, fl
     shorter), eval and init programs (into JAX's persistent compilation cache, which the
     caller has pointed somewhere) and return their compile times; no run dir, and no device
     memory for the state (the programs are lowered for its shapes and layout, which a fresh
-    run and a resume also have: the same programs). Init is a fresh run's first program (its
-    cold compile is seconds of a GPU run's start, the physics' reset among it)."""
+    run and a resume also have: the same programs). Init, the physics' reset among it, is a
+    fresh run's first program: without it here, a run after this would compile it cold."""
     s = setup(cfg, control)
     with auto_warp_note(s.auto_warp):
         state = s.abstract_state()
