@@ -141,12 +141,13 @@ case "${1:-1}" in
       # own with --compile-only (the seconds per program), then trains MINUTES (2) from that
       # cache with the card to itself: what a lower level costs in updates/s. The run dirs come
       # back as $OUT/cold_autotune<L>.tgz; python -m fpdrl_mjx.report cold_* --at-minutes 2 and
-      # their records' updates_per_s
+      # their records' updates_per_s (the run's compile_s: ~0 where the cache held its programs)
       for level in ${AUTOTUNE:-4 0}; do
         dir=$(mktemp -d /tmp/xla_cache_XXXX)
         echo "autotune level $level:"
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$level" timeout 240 python run.py \
-          --env ant --num-envs 2048 --compile-only --compile-cache "$dir" 2>&1 \
+          --env ant --num-envs 2048 --total-steps 400000000 --eval-every 2097152 --compile-only \
+          --compile-cache "$dir" 2>&1 \
           | grep -v -iE "warn|warp" | tail -2
         XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$level" train cold_autotune$level \
           "${MINUTES:-2}" - -- --env ant --num-envs 2048 --eval-every 2097152 --compile-cache "$dir"
