@@ -13,15 +13,7 @@ import numpy as np
 from fpdrl_mjx import evaluate, sweep
 from fpdrl_mjx.checkpoint import Checkpointer
 from fpdrl_mjx.config import Config, RunControl
-from fpdrl_mjx.parallel import replicated
-from fpdrl_mjx.setup import (
-    auto_warp_note,
-    chunk_lengths,
-    eval_key,
-    init_key,
-    make_eval_fn,
-    setup,
-)
+from fpdrl_mjx.setup import auto_warp_note, chunk_lengths, eval_key, make_eval_fn, setup
 
 
 def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, float]:
@@ -44,9 +36,7 @@ def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, fl
             make_eval_fn(s).lower(actor, ns, eval_key(s.cfg, 0)).compile()
             out["eval_s"] = time.perf_counter() - t
         t = time.perf_counter()
-        key = init_key(s.cfg)  # placed as Setup.init_state places it
-        spec = jax.ShapeDtypeStruct(key.shape, key.dtype, sharding=replicated(s.programs.mesh))
-        s.programs.init.lower(spec, s.hyper).compile()
+        s.programs.init.lower(*s.init_args()).compile()
         out["init_s"] = time.perf_counter() - t
     return out
 

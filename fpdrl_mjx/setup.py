@@ -46,11 +46,15 @@ class Setup:
             self.programs.state_sharding,
         )
 
+    def init_args(self) -> tuple[jax.Array, Any]:
+        """The init program's arguments: the init key, replicated on the mesh, and the hyper."""
+        key = jax.device_put(init_key(self.cfg), parallel.replicated(self.programs.mesh))
+        return key, self.hyper
+
     def init_state(self) -> Any:
         """A fresh state, laid out on the mesh like a restored one, so that a fresh run and its
         resume compile the very same train_chunk (and eval) programs."""
-        key = jax.device_put(init_key(self.cfg), parallel.replicated(self.programs.mesh))
-        return self.programs.init(key, self.hyper)
+        return self.programs.init(*self.init_args())
 
 
 def setup(cfg: Config, control: RunControl | None = None) -> Setup:
