@@ -36,7 +36,7 @@ def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, fl
             make_eval_fn(s).lower(actor, ns, eval_key(s.cfg, 0)).compile()
             out["eval_s"] = time.perf_counter() - t
         t = time.perf_counter()
-        s.programs.init.lower(*s.init_args()).compile()
+        s.compile_init()
         out["init_s"] = time.perf_counter() - t
     return out
 

@@ -1,11 +1,13 @@
-"""Compiling a run's programs: train_chunk first, then the eval program on a thread of its own
-while the first chunks run, so that a run's wait before its first chunk is train_chunk's compile
-alone. (Not beside train_chunk's compile: on a GPU both would autotune their kernels on the one
-device at once, and train_chunk's choices would be timed on a busy GPU.)
+"""Compiling a run's programs. A fresh run compiles train_chunk on a thread from the state's
+shapes and layout while init compiles and runs (init without XLA's GPU autotuning, so only
+train_chunk times kernels on the device), so its wait before the first chunk is the longer of
+the two, not their sum. The eval program compiles on a thread of its own while the first chunks
+run, not beside train_chunk's compile: on a GPU both would autotune their kernels on the one
+device at once, and train_chunk's choices would be timed on a busy GPU.
 
 XLA compiles without holding Python's GIL, and a chunk's wait for the device releases it, so the
-eval compile overlaps the training. The eval program is lowered from the shapes and layouts of
-the state's actor and normaliser, taken before the first chunk consumes (donates) the state.
+compiles overlap the work. The eval program is lowered from the shapes and layouts of the
+state's actor and normaliser, taken before the first chunk consumes (donates) the state.
 """
 
 from __future__ import annotations
@@ -59,6 +61,26 @@ class EvalProgram:
     def close(self) -> None:
         """Let a compile still running end before the run does (not mid-way through XLA)."""
         self._pool.shutdown(wait=True)
+
+
+def start_fresh(s: Setup, lengths: list[int], say) -> tuple[Any, dict[int, Any], float]:
+    """A fresh run's state, from init, and its train_chunk programs at each chunk length,
+    compiled on a thread meanwhile from `Setup.abstract_state` (the shapes and layout init gives:
+    the programs `--compile-only` and a resume compile); returns (state, {length: program},
+    compile seconds). An error in either is raised here; after one in init, a compile still
+    running finishes on its thread (XLA's compile cannot be stopped midway)."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix="compile-train")
+    pending = pool.submit(compile_chunks, s, s.abstract_state(), lengths, say)
+    try:
+        state = s.init_state()
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    try:
+        fns, compile_s = pending.result()
+    finally:
+        pool.shutdown(wait=True)
+    return state, fns, compile_s
 
 
 def compile_chunks(s: Setup, state: Any, lengths: list[int], say) -> tuple[dict[int, Any], float]:

@@ -24,6 +24,8 @@ from fpdrl_mjx.config import Config, ConfigError, RunControl
 from fpdrl_mjx.update import Hyper
 from fpdrl_mjx.validate import validate
 
+INIT_COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0}
+
 
 @dataclass(frozen=True)
 class Setup:
@@ -51,10 +53,17 @@ class Setup:
         key = jax.device_put(init_key(self.cfg), parallel.replicated(self.programs.mesh))
         return key, self.hyper
 
+    def compile_init(self) -> Any:
+        """The init program, compiled without XLA's GPU autotuning: it runs once, so its kernels
+        are not worth timing, and a fresh run compiles train_chunk beside it (`compiling`), whose
+        own autotuning would share the device with init's (no effect off GPUs)."""
+        lowered = self.programs.init.lower(*self.init_args())
+        return lowered.compile(compiler_options=INIT_COMPILER_OPTIONS)
+
     def init_state(self) -> Any:
         """A fresh state, laid out on the mesh like a restored one, so that a fresh run and its
         resume compile the very same train_chunk (and eval) programs."""
-        return self.programs.init(*self.init_args())
+        return self.compile_init()(*self.init_args())
 
 
 def setup(cfg: Config, control: RunControl | None = None) -> Setup:

@@ -12,7 +12,7 @@ import numpy as np
 
 from fpdrl_mjx import __version__, parallel, rundir
 from fpdrl_mjx.checkpoint import Checkpointer
-from fpdrl_mjx.compiling import EvalProgram, compile_chunks
+from fpdrl_mjx.compiling import EvalProgram, compile_chunks, start_fresh
 from fpdrl_mjx.config import Config, ConfigError, RunControl
 from fpdrl_mjx.metrics import MetricsWriter
 from fpdrl_mjx.progress import Progress, log_line
@@ -95,11 +95,12 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     try:
         if resuming:
             state = ckpt.restore(s.abstract_state(), control.checkpoint_step)
+            start = int(np.max(state.env_steps))
+            lengths = chunk_lengths(cfg, start // cfg.num_envs)
+            chunk_fns, compile_s = compile_chunks(s, state, lengths[:1], say)
         else:
-            state = s.init_state()
-        start = int(np.max(state.env_steps))
-        lengths = chunk_lengths(cfg, start // cfg.num_envs)
-        chunk_fns, compile_s = compile_chunks(s, state, lengths[:1], say)
+            start, lengths = 0, chunk_lengths(cfg, 0)
+            state, chunk_fns, compile_s = start_fresh(s, lengths[:1], say)
     except BaseException:
         ckpt.close()  # else Orbax's threads outlive the failed start
         raise

@@ -18,6 +18,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -28,12 +29,13 @@ import pytest
 from test_loop import TINY, Run, tiny
 
 import envs
-from fpdrl_mjx import __version__, cli, commands, train
+from fpdrl_mjx import __version__, cli, commands, compiling, train
 from fpdrl_mjx.checkpoint import TMP_SUFFIX, Checkpointer
 from fpdrl_mjx.config import Config, RunControl, flag
 from fpdrl_mjx.metrics import read_metrics
 from fpdrl_mjx.presets import preset_for
 from fpdrl_mjx.records import TIMING_KEYS, Diverged, entropy_gap_note
+from fpdrl_mjx.setup import Setup, chunk_lengths, setup
 
 REPO = Path(__file__).resolve().parents[1]
 CHUNK = TINY["log_every"]  # env steps of one chunk: 4 envs x 16 iterations
@@ -469,3 +471,60 @@ def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(
     assert out.startswith("compiled train_chunk in ") and ", eval in " in out, out
     assert ", init in " in out, out
     assert out.endswith(f", into {jax_cache}") and programs() == before | filled
+
+
+def test_a_fresh_start_compiles_train_chunk_while_init_runs(tmp_path, monkeypatch):
+    """train_chunk compiles on its thread while init runs (init here waits until that compile
+    has begun), from the state's shapes and layout: the very program a state from init gives."""
+    s = setup(pcfg(tmp_path / "run"))
+    lengths = chunk_lengths(s.cfg, 0)[:1]
+    begun = threading.Event()
+    real_compile, real_init = compiling.compile_chunks, Setup.init_state
+
+    def compile_chunks(*args):
+        begun.set()
+        return real_compile(*args)
+
+    def init_state(self):
+        assert begun.wait(120), "init ran before train_chunk's compile began"
+        return real_init(self)
+
+    monkeypatch.setattr(compiling, "compile_chunks", compile_chunks)
+    monkeypatch.setattr(Setup, "init_state", init_state)
+    state, fns, compile_s = compiling.start_fresh(s, lengths, lambda msg: None)
+    assert list(fns) == lengths and compile_s > 0
+    monkeypatch.undo()
+    serial = s.init_state()
+    assert_trees_equal(state, serial)
+    n, chunk = lengths[0], s.programs.train_chunk
+    assert (
+        chunk.lower(s.abstract_state(), s.hyper, n).as_text()
+        == chunk.lower(serial, s.hyper, n).as_text()
+    )
+    state, metrics = fns[n](state, s.hyper)
+    assert int(np.max(state.env_steps)) == n * s.cfg.num_envs and float(metrics["finite"]) == 1.0
+
+
+def test_an_error_in_init_is_raised_without_waiting_for_the_compile(tmp_path, monkeypatch):
+    cfg = pcfg(tmp_path / "run", actor="gaussian", critic="mean")
+    s = setup(cfg)
+    release, begun, ended = threading.Event(), threading.Event(), threading.Event()
+
+    def compile_chunks(*args):  # a compile that lasts until the test lets it end
+        begun.set()
+        release.wait(60)
+        ended.set()
+        return {}, 0.0
+
+    def init_state(self):
+        begun.wait(120)
+        raise RuntimeError("out of memory in init")
+
+    monkeypatch.setattr(compiling, "compile_chunks", compile_chunks)
+    monkeypatch.setattr(Setup, "init_state", init_state)
+    try:
+        with pytest.raises(RuntimeError, match="out of memory in init"):
+            compiling.start_fresh(s, chunk_lengths(s.cfg, 0)[:1], lambda msg: None)
+        assert not ended.is_set()  # raised while the compile still ran
+    finally:
+        release.set()
