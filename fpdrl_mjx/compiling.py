@@ -70,16 +70,14 @@ def start_fresh(s: Setup, lengths: list[int], say) -> tuple[Any, dict[int, Any],
     compile seconds). An error in either is raised here; after one in init, a compile still
     running finishes on its thread (XLA's compile cannot be stopped midway)."""
     pool = ThreadPoolExecutor(1, thread_name_prefix="compile-train")
-    pending = pool.submit(compile_chunks, s, s.abstract_state(), lengths, say)
+    pending = pool.submit(lambda: compile_chunks(s, s.abstract_state(), lengths, say))
     try:
         state = s.init_state()
+        fns, compile_s = pending.result()
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
-    try:
-        fns, compile_s = pending.result()
-    finally:
-        pool.shutdown(wait=True)
+    pool.shutdown()
     return state, fns, compile_s
 
 

@@ -281,7 +281,7 @@ class RunControl:
     compile_cache: str = "auto"
     """JAX's persistent compilation cache (run.py): a later run of the same program loads it
     instead of compiling it. auto: $JAX_COMPILATION_CACHE_DIR if set, else
-    $FPDRL_MJX_CACHE/xla, else ~/.cache/fpdrl_mjx/xla; off: none; else the folder."""
+    $FPDRL_MJX_CACHE/xla, else ~/.cache/fpdrl_mjx/xla; off: no cache; else the folder."""
 
 
 def flag(name: str) -> str:
