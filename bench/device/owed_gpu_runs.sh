@@ -82,7 +82,8 @@ case "${1:-1}" in
       # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000). FLAGS: more flags, TAG: a name for
       # them (humanoid takes ant's flow and critic settings unmeasured; against its preset
       # before them: TAG=before FLAGS="--actor-batch-size 8192 --flow-steps 4 --trace auto
-      # --actor-log-prob trace --num-layers 2 --no-critic-layer-norm"). An eval every 1M env
+      # --actor-log-prob trace --num-layers 2 --no-critic-layer-norm"; a user's first run, no
+      # compile cache: TAG=cold FLAGS="--compile-cache off" MINUTES=5.5). An eval every 1M env
       # steps (~1.5 s each); the run dir comes back as
       # $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join with
       # python -m fpdrl_mjx.report goal_* --at-minutes 5 9
