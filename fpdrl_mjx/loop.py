@@ -2,7 +2,8 @@
 
 `build(cfg, env)` returns the jitted programs, closed over the static config and the network
 definitions, never over mutable globals. The actor and critic kinds are values passed in (flow |
-gaussian, quantile | mean), not copies of the loop; the update itself is `update.py`'s.
+gaussian, quantile | mean), not copies of the loop; the update itself is `update.py`'s, what a
+chunk reports (episode sums, their reduction, the density diagnostics) `chunk_metrics.py`'s.
 
 Data parallel over a device mesh (`parallel.py`): `train_chunk` is a `shard_map` whose body sees
 this device's envs and buffer block. Every random draw is keyed by a global index (env id, batch
@@ -29,6 +30,13 @@ from jax.sharding import Mesh, PartitionSpec
 from envs.base import SEED_AXIS, env_keys
 from fpdrl_mjx import algos, normalizer, parallel, sweep
 from fpdrl_mjx import buffer as replay
+from fpdrl_mjx.chunk_metrics import (
+    DIAGNOSTIC_ROWS,
+    DIAGNOSTIC_SALT,
+    density_diagnostics,
+    env_sums,
+    summarize,
+)
 from fpdrl_mjx.config import Config
 from fpdrl_mjx.nets import make_actor, make_critic_for
 from fpdrl_mjx.networks import Actor, Critic
@@ -36,7 +44,6 @@ from fpdrl_mjx.parallel import AXIS
 from fpdrl_mjx.types import NormState, TrainState, Transition
 from fpdrl_mjx.update import (
     FLOAT_FIELDS,
-    UPDATE_KEYS,
     Hyper,
     Learner,
     init_learner,
@@ -46,8 +53,6 @@ from fpdrl_mjx.update import (
 )
 
 Metrics = dict[str, jax.Array]
-
-DIAGNOSTIC_ROWS = 256  # states per device for the once-a-chunk `entropy_true`
 
 
 def hyper_for(cfg: Config, action_size: int) -> Hyper:
@@ -198,7 +203,7 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         learn = (state.iteration + 1 >= start_iters) & (buf.size >= min(start_iters, buf.capacity))
         skip = lambda ls, buf, ns, h, key: (ls, no_update_metrics())
         learner_state, um = jax.lax.cond(learn, updates, skip, state.learner, buf, ns, h, k_upd)
-        m = {**um, "learned": learn.astype(jnp.float32), **env_sums(env_state)}
+        m = {**um, "learned": learn.astype(jnp.float32), **env_sums(env_state, cfg.num_envs, total)}
         new_state = TrainState(
             learner=learner_state,
             obs_norm=ns,
@@ -210,46 +215,14 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         )
         return new_state, m
 
-    def env_sums(env_state: Any) -> Metrics:
-        done = (env_state.terminated | env_state.truncated).astype(jnp.float32)
-        return total(
-            {
-                "episodes": jnp.sum(done),
-                "return_sum": jnp.sum(done * env_state.done_return),
-                "length_sum": jnp.sum(done * env_state.done_length.astype(jnp.float32)),
-                "terminations": jnp.sum(env_state.terminated.astype(jnp.float32)),
-                "nan_resets": jnp.sum(env_state.nan.astype(jnp.float32)),
-                "reward_mean": jnp.sum(env_state.reward) / cfg.num_envs,
-            }
-        )
-
-    def density_diagnostics(state: TrainState) -> Metrics:
-        """At (up to) 256 of the envs' current states: `entropy_true`, -E log pi by the sampler's
-        exact density (what `entropy`, the losses' estimate such as the flow's trace, would be
-        if it were exact); where `sample`'s log-prob is an estimate, `entropy_estimate`, that
-        estimate (`--trace`'s, which the critic's target takes even under `--actor-log-prob
-        exact`) on the same samples; and for the flow `euler_folds`, the fraction of Euler steps
-        with det(I + dt J) <= 0 (where a map folds, that density, which assumes a one-to-one
-        map, is wrong). Once per chunk, from a key folded off the state's: the training stream
-        is untouched."""
-        if not actor.has_density:
-            return {}
-        obs = norm(state.obs_norm, state.env.obs[:DIAGNOSTIC_ROWS])
-        key = jax.random.fold_in(state.key, 0xD1A6)
-        _, logp = actor.sample_exact(state.learner.actor, obs, key)
-        rows = total(jnp.float32(obs.shape[0]))
-        out = {"entropy_true": total(jnp.sum(logp)) / -rows}
-        if not actor.exact_log_prob:
-            _, est = actor.sample(state.learner.actor, obs, key)
-            out["entropy_estimate"] = total(jnp.sum(est)) / -rows
-        if actor.fold_fraction is not None:
-            folds = actor.fold_fraction(state.learner.actor, obs, key)
-            out["euler_folds"] = total(jnp.sum(folds)) / rows
-        return out
-
     def chunk_body(state: TrainState, h: Hyper, iters: int) -> tuple[TrainState, Metrics]:
         state, ms = jax.lax.scan(lambda st, _: iteration(st, h), state, None, length=iters)
-        return state, {**summarize(ms), **density_diagnostics(state)}
+        # The density diagnostics: at the envs' current states, from a key folded off the
+        # state's (the training stream is untouched), once per chunk.
+        obs = norm(state.obs_norm, state.env.obs[:DIAGNOSTIC_ROWS])
+        key = jax.random.fold_in(state.key, DIAGNOSTIC_SALT)
+        diagnostics = density_diagnostics(actor, state.learner.actor, obs, key, total)
+        return state, {**summarize(ms), **diagnostics}
 
     # Devices: train_chunk's body runs per device on its env block. Members (sweep variants x
     # seeds): vmapped inside it.
@@ -291,25 +264,3 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         mesh=mesh,
         state_sharding=state_sharding,
     )
-
-
-def summarize(ms: Metrics) -> Metrics:
-    """Reduce per-iteration metrics [T] to one value each for the chunk."""
-    learned = ms["learned"]
-    n_learn = jnp.sum(learned)
-    # NaN, not 0, for a chunk without updates (before learning_starts): nothing was measured.
-    out = {
-        k: jnp.where(n_learn > 0, jnp.sum(ms[k] * learned) / jnp.maximum(n_learn, 1.0), jnp.nan)
-        for k in UPDATE_KEYS
-    }
-    # A chunk is finite only if every update in it was (no averaging away of a NaN).
-    out["finite"] = jnp.all(jnp.where(learned > 0, ms["finite"] > 0, True)).astype(jnp.float32)
-    episodes = jnp.sum(ms["episodes"])
-    out["episodes"] = episodes
-    out["train_return"] = jnp.where(episodes > 0, jnp.sum(ms["return_sum"]) / episodes, jnp.nan)
-    out["train_length"] = jnp.where(episodes > 0, jnp.sum(ms["length_sum"]) / episodes, jnp.nan)
-    out["terminations"] = jnp.sum(ms["terminations"])
-    out["nan_resets"] = jnp.sum(ms["nan_resets"])
-    out["reward_mean"] = jnp.mean(ms["reward_mean"])
-    out["learning_iters"] = n_learn
-    return out

@@ -12,17 +12,16 @@ import numpy as np
 import pytest
 
 from fpdrl_mjx.networks import stacked
-from fpdrl_mjx.networks.flow import (
-    FlowVelocityNet,
+from fpdrl_mjx.networks.base import tanh_squash
+from fpdrl_mjx.networks.euler import (
     euler_folds,
     euler_step_density,
     flow_integrate,
     flow_sample_and_logprob,
     linearized,
-    make_flow_actor,
     resolve_trace,
-    tanh_squash,
 )
+from fpdrl_mjx.networks.flow import FlowVelocityNet, make_flow_actor
 from fpdrl_mjx.networks.velocity import _TransformerBlock
 
 # Small network: keeps every compile in this file short on 2 CPU cores.

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fpdrl_mjx.networks import flow, flow_reference
+from fpdrl_mjx.networks import euler, flow, flow_reference
 
 NET = dict(d_model=16, num_layers=2, num_heads=2, obs_hidden=(32,))
 D, OBS_DIM, BATCH = 3, 5, 6
@@ -113,11 +113,11 @@ def test_velocity_and_jvps_equal_reference(dtype):
     assert np.max(np.abs(ref_out[0][1])) > 0.1  # JVPs that are not ~0
 
 
-@pytest.mark.parametrize("K", [1, 2, 9])  # 9 > flow._MAX_UNROLL: the rolled loop
+@pytest.mark.parametrize("K", [1, 2, 9])  # 9 > euler.MAX_UNROLL: the rolled loop
 @pytest.mark.parametrize("trace", TRACES)
 def test_sample_equals_reference(trace, K):
     """Actions and log-probs of every trace mode and K (probes from the same per-row keys)."""
-    assert (K > flow._MAX_UNROLL) == (K == 9)
+    assert (K > euler.MAX_UNROLL) == (K == 9)
     new, ref = _actors(trace, K, num_layers=0)
     obs, params = _obs(), _params(0)
     (act, logp), (act_r, logp_r) = jax.jit(lambda p: [a.sample(p, obs, KEY) for a in (new, ref)])(

@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 
 from fpdrl_mjx.networks.base import Actor, Params, row_keys, standard_normal_logpdf, tanh_squash
-from fpdrl_mjx.networks.flow import _time_grid, _unroll, check_flow_args, resolve_trace
+from fpdrl_mjx.networks.euler import resolve_trace, time_grid, unroll_for
+from fpdrl_mjx.networks.flow import check_flow_args
 from fpdrl_mjx.networks.velocity import sinusoidal_time_features
 
 VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]  # (t scalar, a[d]) -> v[d], ONE sample
@@ -39,7 +40,7 @@ def euler_step_density(
 ) -> tuple[jax.Array, jax.Array]:
     """One Euler step's velocity v[d] and log-density decrease (scalar) at (t, a[d]): dt Tr J
     ("exact"; "hutchinson" in expectation), dt Tr J - dt^2 ||J||_F^2 / 2 ("hutchinson2", in
-    expectation), log|det(I + dt J)| ("logdet"); see `fpdrl_mjx.networks.flow`."""
+    expectation), log|det(I + dt J)| ("logdet"); see `fpdrl_mjx.networks.euler`."""
     d = a.shape[-1]
     f = lambda x: velocity_fn(t, x)
     v, jvp = jax.linearize(f, a)
@@ -74,7 +75,7 @@ def flow_sample_and_logprob(
     """Integrate a0[d] with K Euler steps -> (u[d] pre-tanh, log p(u) scalar); `key` feeds the
     Hutchinson probes only, split into one key per step."""
     trace = resolve_trace(trace, a0.shape[-1]) if trace == "auto" else trace
-    ts, dt = _time_grid(flow_steps, a0.dtype)
+    ts, dt = time_grid(flow_steps, a0.dtype)
     step_keys = jax.random.split(key, flow_steps)  # [K] keys
 
     def body(carry, xs):
@@ -86,16 +87,16 @@ def flow_sample_and_logprob(
         return (a + dt * v, logp - dlogp), None
 
     (u, logp_u), _ = jax.lax.scan(
-        body, (a0, standard_normal_logpdf(a0)), (ts, step_keys), unroll=_unroll(flow_steps)
+        body, (a0, standard_normal_logpdf(a0)), (ts, step_keys), unroll=unroll_for(flow_steps)
     )
     return u, logp_u
 
 
 def flow_integrate(velocity_fn: VelocityFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
     """Euler-integrate a0[d] through the flow without density bookkeeping -> u[d]."""
-    ts, dt = _time_grid(flow_steps, a0.dtype)
+    ts, dt = time_grid(flow_steps, a0.dtype)
     step = lambda a, t: (a + dt * velocity_fn(t, a), None)
-    u, _ = jax.lax.scan(step, a0, ts, unroll=_unroll(flow_steps))
+    u, _ = jax.lax.scan(step, a0, ts, unroll=unroll_for(flow_steps))
     return u
 
 

@@ -1,0 +1,85 @@
+"""What one chunk of the training loop reports: the envs' sums per vectorised step, their
+reduction over the chunk beside the updates' metrics, and the actor's density diagnostics.
+
+All of it runs inside the compiled chunk; `total` is the sum over the devices (a psum in the
+shard_map body), so every figure is the global one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from fpdrl_mjx.networks import Actor
+from fpdrl_mjx.update import UPDATE_KEYS
+
+Metrics = dict[str, jax.Array]
+Total = Callable[[Any], Any]
+
+DIAGNOSTIC_ROWS = 256  # states per device for the once-a-chunk `entropy_true`
+DIAGNOSTIC_SALT = 0xD1A6  # folded into the state's key: the training stream is untouched
+
+
+def env_sums(env_state: Any, num_envs: int, total: Total) -> Metrics:
+    """One vectorised step's finished episodes (count, return and length sums), terminations,
+    NaN resets and mean reward, over all devices' envs."""
+    done = (env_state.terminated | env_state.truncated).astype(jnp.float32)
+    return total(
+        {
+            "episodes": jnp.sum(done),
+            "return_sum": jnp.sum(done * env_state.done_return),
+            "length_sum": jnp.sum(done * env_state.done_length.astype(jnp.float32)),
+            "terminations": jnp.sum(env_state.terminated.astype(jnp.float32)),
+            "nan_resets": jnp.sum(env_state.nan.astype(jnp.float32)),
+            "reward_mean": jnp.sum(env_state.reward) / num_envs,
+        }
+    )
+
+
+def summarize(ms: Metrics) -> Metrics:
+    """Reduce per-iteration metrics [T] to one value each for the chunk."""
+    learned = ms["learned"]
+    n_learn = jnp.sum(learned)
+    # NaN, not 0, for a chunk without updates (before learning_starts): nothing was measured.
+    out = {
+        k: jnp.where(n_learn > 0, jnp.sum(ms[k] * learned) / jnp.maximum(n_learn, 1.0), jnp.nan)
+        for k in UPDATE_KEYS
+    }
+    # A chunk is finite only if every update in it was (no averaging away of a NaN).
+    out["finite"] = jnp.all(jnp.where(learned > 0, ms["finite"] > 0, True)).astype(jnp.float32)
+    episodes = jnp.sum(ms["episodes"])
+    out["episodes"] = episodes
+    out["train_return"] = jnp.where(episodes > 0, jnp.sum(ms["return_sum"]) / episodes, jnp.nan)
+    out["train_length"] = jnp.where(episodes > 0, jnp.sum(ms["length_sum"]) / episodes, jnp.nan)
+    out["terminations"] = jnp.sum(ms["terminations"])
+    out["nan_resets"] = jnp.sum(ms["nan_resets"])
+    out["reward_mean"] = jnp.mean(ms["reward_mean"])
+    out["learning_iters"] = n_learn
+    return out
+
+
+def density_diagnostics(
+    actor: Actor, params: Any, obs: jax.Array, key: jax.Array, total: Total
+) -> Metrics:
+    """At this device's `obs` (normalised, up to DIAGNOSTIC_ROWS of the envs' current states):
+    `entropy_true`, -E log pi by the sampler's exact density (what `entropy`, the losses'
+    estimate such as the flow's trace, would be if it were exact); where `sample`'s log-prob is
+    an estimate, `entropy_estimate`, that estimate (`--trace`'s, which the critic's target takes
+    even under `--actor-log-prob exact`) on the same samples; and for the flow `euler_folds`, the
+    fraction of Euler steps with det(I + dt J) <= 0 (where a map folds, that density, which
+    assumes a one-to-one map, is wrong). Empty for an actor without a density."""
+    if not actor.has_density:
+        return {}
+    _, logp = actor.sample_exact(params, obs, key)
+    rows = total(jnp.float32(obs.shape[0]))
+    out = {"entropy_true": total(jnp.sum(logp)) / -rows}
+    if not actor.exact_log_prob:
+        _, est = actor.sample(params, obs, key)
+        out["entropy_estimate"] = total(jnp.sum(est)) / -rows
+    if actor.fold_fraction is not None:
+        folds = actor.fold_fraction(params, obs, key)
+        out["euler_folds"] = total(jnp.sum(folds)) / rows
+    return out
