@@ -228,11 +228,19 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     # seeds): vmapped inside it.
     members = cfg.num_members()
     batched = members > 1
+    replicated = parallel.replicated(mesh)
+    # init's arguments as a run passes them (`Setup.init_args`: replicated on the mesh)
+    as_given = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated,
+                                              weak_type=x.weak_type)  # fmt: skip
     key_shape = jax.ShapeDtypeStruct((members, 2) if batched else (2,), jnp.uint32)
-    hyper = hyper_for(cfg, act_size)
+    init_args = (as_given(key_shape), jax.tree.map(as_given, hyper_for(cfg, act_size)))
     over_seeds = (lambda f: jax.vmap(f, axis_name=SEED_AXIS)) if batched else (lambda f: f)
     init_fn = over_seeds(init)
-    specs = parallel.state_specs(jax.eval_shape(init_fn, key_shape, hyper), cfg.num_envs, batched)
+    # The state's shapes by tracing init under a jit, on those arguments: the jit below (the
+    # same function, its output layout added) and its lowering reuse that trace, so a run
+    # traces init once, not here and again for its program.
+    shapes = jax.eval_shape(jax.jit(init_fn), *init_args)
+    specs = parallel.state_specs(shapes, cfg.num_envs, batched)
     state_sharding = parallel.shardings(mesh, specs)
 
     def train_chunk(state: TrainState, h: Hyper, iters: int) -> tuple[TrainState, Metrics]:
@@ -247,7 +255,6 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     # The state's layout is declared on both sides of a chunk, so every chunk gets the layout
     # the program was compiled for (also for leaves XLA could lay out either way, e.g. the
     # zero-size ones of some physics states).
-    replicated = parallel.replicated(mesh)
     return Programs(
         init=jax.jit(init_fn, out_shardings=state_sharding),
         train_chunk=jax.jit(

@@ -41,7 +41,7 @@ class Setup:
     def abstract_state(self) -> Any:
         """The TrainState's shapes with this run's mesh layout: a restore target (a checkpoint
         written on N devices restores onto this run's M)."""
-        shapes = jax.eval_shape(self.programs.init, init_key(self.cfg), self.hyper)
+        shapes = jax.eval_shape(self.programs.init, *self.init_args())  # build's trace of init
         return jax.tree.map(
             lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
             shapes,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import envs
-from fpdrl_mjx import loop
+from fpdrl_mjx import loop, parallel
 from fpdrl_mjx.config import Config
 
 # Small networks keep CPU compile and step times low; the maths is the same.
@@ -51,10 +51,11 @@ class Run:
     def __init__(self, cfg, env):
         self.cfg, self.env = cfg, env
         self.progs = loop.build(cfg, env)
-        self.hyper = loop.hyper_for(cfg, env.action_size)
+        self.replicated = parallel.replicated(self.progs.mesh)  # as `Setup` places them
+        self.hyper = jax.device_put(loop.hyper_for(cfg, env.action_size), self.replicated)
 
     def init(self, key):
-        return self.progs.init(key, self.hyper)
+        return self.progs.init(jax.device_put(key, self.replicated), self.hyper)
 
     def chunk(self, state, iters=None):
         return self.progs.train_chunk(state, self.hyper, iters or self.cfg.iters_per_chunk())

@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_loop import TINY, Run, tiny
+from test_loop import TINY, CountingEnv, Run, tiny
 
 import envs
-from fpdrl_mjx import __version__, cli, commands, compiling, train
+from fpdrl_mjx import __version__, cli, commands, compiling, loop, train
 from fpdrl_mjx.checkpoint import TMP_SUFFIX, Checkpointer
 from fpdrl_mjx.config import Config, RunControl, flag
 from fpdrl_mjx.metrics import read_metrics
@@ -503,6 +503,22 @@ def test_a_fresh_start_compiles_train_chunk_while_init_runs(tmp_path, monkeypatc
     )
     state, metrics = fns[n](state, s.hyper)
     assert int(np.max(state.env_steps)) == n * s.cfg.num_envs and float(metrics["finite"]) == 1.0
+
+
+@pytest.mark.parametrize("num_seeds", [1, 2])
+def test_a_run_traces_init_once(tmp_path, num_seeds):
+    """The state's layout (build), its shapes for train_chunk's compile (`abstract_state`) and
+    init's own program (`init_args`) come from one trace of init: its env reset runs once."""
+    s = setup(pcfg(tmp_path / "run", num_seeds=num_seeds))
+    env = CountingEnv(s.env)
+    s = dataclasses.replace(s, env=env, programs=loop.build(s.cfg, env))
+    assert env.resets == 1
+    abstract = s.abstract_state()
+    lowered = s.programs.init.lower(*s.init_args())
+    assert env.resets == 1
+    assert jax.tree.map(lambda x: (x.shape, x.dtype), abstract) == jax.tree.map(
+        lambda x: (x.shape, x.dtype), lowered.out_info
+    )
 
 
 def test_an_error_in_init_is_raised_without_waiting_for_the_compile(tmp_path, monkeypatch):
