@@ -136,16 +136,15 @@ case "${1:-1}" in
         esac
         train lever_$v "${MINUTES:-4}" - -- --env ant --num-envs 2048 --eval-every 2097152 $flags
       done ;;
-  26) # issue 25: the default ant command's cold start (~100 s to its first chunk cold against
-      # ~22 s from the compile cache, the 2026-12-23 goal runs): first a run of MINUTES (2) into
-      # an empty cache, as a user's first run (train_chunk compiling beside init: its first
-      # chunk against 122 s, its updates/s against the goal's 396); then by XLA setting
-      # (AUTOTUNE: GPU autotune levels, 0 by default; "4 0" adds XLA's default): each compiles
-      # cold into a cache folder of its own with --compile-only (the seconds per program), then
-      # trains MINUTES from that cache with the card to itself: what a lower level costs in
-      # updates/s. The run dirs come back as $OUT/cold_*.tgz; python -m fpdrl_mjx.report cold_*
-      # --at-minutes 2 and their records' updates_per_s (the run's compile_s: ~0 where the
-      # cache held its programs)
+  26) # issue 25: the default ant command's cold start: first a run of MINUTES (2) into an
+      # empty cache, as a user's first run (train_chunk compiling beside init; its first chunk
+      # at 67.9 s and 396 updates/s on an H100, BENCHMARKS' H100 section on the cold start);
+      # then by XLA setting (AUTOTUNE: GPU autotune levels, 0 by default; "4 0" adds XLA's
+      # default): each compiles cold into a cache folder of its own with --compile-only (the
+      # seconds per program), then trains MINUTES from that cache with the card to itself:
+      # what a lower level costs in updates/s (level 0: 203 against 396). The run dirs come
+      # back as $OUT/cold_*.tgz; python -m fpdrl_mjx.report cold_* --at-minutes 2 and their
+      # records' updates_per_s (the run's compile_s: ~0 where the cache held its programs)
       train cold_start "${MINUTES:-2}" - -- --env ant --num-envs 2048 --eval-every 2097152 \
         --compile-cache "$(mktemp -d /tmp/xla_cache_XXXX)"
       for level in ${AUTOTUNE:-0}; do
