@@ -41,10 +41,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,
     "walker2d": LOCOMOTION,
-    # humanoid (d = 17) takes ant's flow and critic settings, unmeasured on it: by
-    # bench.flow_cost's account ~15 GFLOP of flow per update against ~43 with two blocks and
-    # ~141 with K = 4, `auto` (Hutchinson at d > 6) and the actor on the whole batch, and the
-    # same gaming where an estimate is in the actor's loss
+    # humanoid (d = 17) takes ant's flow and critic settings: by bench.flow_cost's account
+    # ~15 GFLOP of flow per update against ~43 with two blocks and ~141 with K = 4, `auto`
+    # (Hutchinson at d > 6) and the actor on the whole batch, and the same gaming where an
+    # estimate is in the actor's loss (measured against Brax PPO, not against those settings)
     "humanoid": {
         **LOCOMOTION,
         **FLOW_AT_SCALE,
