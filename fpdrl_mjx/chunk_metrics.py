@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from fpdrl_mjx.networks import Actor
+from fpdrl_mjx.types import TrainState
 from fpdrl_mjx.update import UPDATE_KEYS
 
 Metrics = dict[str, jax.Array]
@@ -62,17 +63,21 @@ def summarize(ms: Metrics) -> Metrics:
 
 
 def density_diagnostics(
-    actor: Actor, params: Any, obs: jax.Array, key: jax.Array, total: Total
+    actor: Actor, state: TrainState, normalize: Callable[[Any, jax.Array], jax.Array], total: Total
 ) -> Metrics:
-    """At this device's `obs` (normalised, up to DIAGNOSTIC_ROWS of the envs' current states):
-    `entropy_true`, -E log pi by the sampler's exact density (what `entropy`, the losses'
-    estimate such as the flow's trace, would be if it were exact); where `sample`'s log-prob is
-    an estimate, `entropy_estimate`, that estimate (`--trace`'s, which the critic's target takes
-    even under `--actor-log-prob exact`) on the same samples; and for the flow `euler_folds`, the
-    fraction of Euler steps with det(I + dt J) <= 0 (where a map folds, that density, which
-    assumes a one-to-one map, is wrong). Empty for an actor without a density."""
+    """At (up to) DIAGNOSTIC_ROWS of this device's envs' current states, normalised by
+    `normalize(obs_norm, obs)`: `entropy_true`, -E log pi by the sampler's exact density (what
+    `entropy`, the losses' estimate such as the flow's trace, would be if it were exact); where
+    `sample`'s log-prob is an estimate, `entropy_estimate`, that estimate (`--trace`'s, which
+    the critic's target takes even under `--actor-log-prob exact`) on the same samples; and for
+    the flow `euler_folds`, the fraction of Euler steps with det(I + dt J) <= 0 (where a map
+    folds, that density, which assumes a one-to-one map, is wrong). From a key folded off the
+    state's: the training stream is untouched. Empty for an actor without a density."""
     if not actor.has_density:
         return {}
+    params = state.learner.actor
+    obs = normalize(state.obs_norm, state.env.obs[:DIAGNOSTIC_ROWS])
+    key = jax.random.fold_in(state.key, DIAGNOSTIC_SALT)
     _, logp = actor.sample_exact(params, obs, key)
     rows = total(jnp.float32(obs.shape[0]))
     out = {"entropy_true": total(jnp.sum(logp)) / -rows}

@@ -30,13 +30,7 @@ from jax.sharding import Mesh, PartitionSpec
 from envs.base import SEED_AXIS, env_keys
 from fpdrl_mjx import algos, normalizer, parallel, sweep
 from fpdrl_mjx import buffer as replay
-from fpdrl_mjx.chunk_metrics import (
-    DIAGNOSTIC_ROWS,
-    DIAGNOSTIC_SALT,
-    density_diagnostics,
-    env_sums,
-    summarize,
-)
+from fpdrl_mjx.chunk_metrics import density_diagnostics, env_sums, summarize
 from fpdrl_mjx.config import Config
 from fpdrl_mjx.nets import make_actor, make_critic_for
 from fpdrl_mjx.networks import Actor, Critic
@@ -77,7 +71,9 @@ class Programs:
     shorter last chunk where the run ends inside one. With several members (cfg.num_members():
     sweep variants x seeds), `init` takes keys [M, 2], states and Hyper carry a leading member
     axis and metrics are [M]; the policy functions stay per member. `state_sharding` is the
-    TrainState's layout on `mesh` (what init returns and a restore must reproduce)."""
+    TrainState's layout on `mesh` (what init returns and a restore must reproduce),
+    `abstract_state` its shapes with that layout (what train_chunk compiles for without a
+    state, and a restore's target)."""
 
     init: Callable[[jax.Array, Hyper], TrainState]
     train_chunk: Callable[[TrainState, Hyper, int], tuple[TrainState, Metrics]]
@@ -87,6 +83,7 @@ class Programs:
     critic: Critic
     mesh: Mesh
     state_sharding: Any
+    abstract_state: Any
 
 
 def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
@@ -217,12 +214,7 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
 
     def chunk_body(state: TrainState, h: Hyper, iters: int) -> tuple[TrainState, Metrics]:
         state, ms = jax.lax.scan(lambda st, _: iteration(st, h), state, None, length=iters)
-        # The density diagnostics: at the envs' current states, from a key folded off the
-        # state's (the training stream is untouched), once per chunk.
-        obs = norm(state.obs_norm, state.env.obs[:DIAGNOSTIC_ROWS])
-        key = jax.random.fold_in(state.key, DIAGNOSTIC_SALT)
-        diagnostics = density_diagnostics(actor, state.learner.actor, obs, key, total)
-        return state, {**summarize(ms), **diagnostics}
+        return state, {**summarize(ms), **density_diagnostics(actor, state, norm, total)}
 
     # Devices: train_chunk's body runs per device on its env block. Members (sweep variants x
     # seeds): vmapped inside it.
@@ -242,6 +234,9 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
     shapes = jax.eval_shape(jax.jit(init_fn), *init_args)
     specs = parallel.state_specs(shapes, cfg.num_envs, batched)
     state_sharding = parallel.shardings(mesh, specs)
+    abstract_state = jax.tree.map(
+        lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), shapes, state_sharding
+    )
 
     def train_chunk(state: TrainState, h: Hyper, iters: int) -> tuple[TrainState, Metrics]:
         return jax.shard_map(
@@ -270,4 +265,5 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         critic=learner.critic,
         mesh=mesh,
         state_sharding=state_sharding,
+        abstract_state=abstract_state,
     )

@@ -39,14 +39,9 @@ class Setup:
     auto_warp: bool
 
     def abstract_state(self) -> Any:
-        """The TrainState's shapes with this run's mesh layout: a restore target (a checkpoint
-        written on N devices restores onto this run's M)."""
-        shapes = jax.eval_shape(self.programs.init, *self.init_args())  # build's trace of init
-        return jax.tree.map(
-            lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
-            shapes,
-            self.programs.state_sharding,
-        )
+        """The TrainState's shapes with this run's mesh layout (`Programs.abstract_state`): a
+        restore target (a checkpoint written on N devices restores onto this run's M)."""
+        return self.programs.abstract_state
 
     def init_args(self) -> tuple[jax.Array, Any]:
         """The init program's arguments: the init key, replicated on the mesh, and the hyper."""

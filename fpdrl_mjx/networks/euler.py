@@ -126,7 +126,7 @@ def unroll_for(flow_steps: int) -> int:
     """Scan unroll factor: fully unrolled for small K, a rolled loop beyond that.
 
     A while loop blocks fusion across steps; for large K a rolled loop bounds the program size
-    and compile time. On XLA:CPU at K = 4 the two now run and compile within ~10% of each other
+    and compile time. On XLA:CPU at K = 4 the two run and compile within ~10% of each other
     (the target sample and actor gradient at ant's and the smoke shapes, BENCHMARKS.md); on a
     GPU the choice is unmeasured.
     """
