@@ -9,7 +9,6 @@ import math
 import sys
 import time
 from collections.abc import Callable, Mapping
-from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -154,8 +153,6 @@ class Progress:
         if self.enabled and self.interactive:
             self._start_bar(start_steps)
 
-    # -- public API --------------------------------------------------------------------------
-
     def update(self, env_steps: int, info: Mapping[str, Any] | None = None) -> None:
         """Record progress after a chunk; prints/refreshes as the mode allows."""
         if not self.enabled or self._closed:
@@ -225,15 +222,8 @@ class Progress:
     def __enter__(self) -> Progress:
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.close()
-
-    # -- internals ---------------------------------------------------------------------------
 
     def _eta_s(self, now: float) -> float | None:
         remaining = self.total_steps - self._steps
