@@ -11,9 +11,11 @@ from typing import Any
 # Step counts are whole chunks (--log-every), so that no run needs a second, shorter program
 # for its last chunk: 10,223,616 is 39 chunks of 262,144 (~10M).
 
-# Locomotion on a GPU: thousands of envs, large batches, a few updates per vectorised step.
+# Locomotion on a GPU: thousands of envs, large batches, a few updates per vectorised step. An
+# eval averages 128 episodes, as Brax's PPO and SAC do (their num_eval_envs): with 10, one fall
+# moves an ant's eval by hundreds, and a best eval by a wall-clock mark then rewards the noise.
 LOCOMOTION: dict[str, Any] = dict(
-    num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_223_616
+    num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_223_616, eval_episodes=128
 )
 
 # The flow's update is the loop's cost at that scale, so the flow's settings buy updates/s
@@ -151,7 +153,7 @@ PAPER: dict[str, Any] = dict(
 )
 # The scale settings a preset may keep under `--preset paper`.
 SCALE = ("num_envs", "batch_size", "updates_per_step", "total_steps", "learning_starts",
-         "log_every", "eval_every", "buffer_size", "episode_length")  # fmt: skip
+         "log_every", "eval_every", "eval_episodes", "buffer_size", "episode_length")  # fmt: skip
 # The paper's protocol on gymnasium's v4 tasks (its Table 1: "one million" training steps, the
 # best eval of the last 10% of training, 10 episodes an eval): SAC's regime of one env and one
 # update of batch 256 per env step, a 1M replay buffer, 10,000 steps of uniform random actions

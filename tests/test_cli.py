@@ -302,6 +302,17 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert not cli.parse(["--env", "ant", "--no-critic-layer-norm"])[0].critic_layer_norm
 
 
+def test_locomotion_evals_average_brax_s_128_episodes():
+    # as Brax's PPO and SAC evaluate (num_eval_envs=128), so best-eval figures set beside theirs
+    # carry the same noise; --preset paper at the env's scale keeps it, the v4 protocol takes 10
+    for env in ("ant", "humanoid", "halfcheetah", "Ant-v4"):
+        assert cli.parse(["--env", env])[0].eval_episodes == 128, env
+    assert cli.parse(["--env", "ant", "--preset", "paper"])[0].eval_episodes == 128
+    assert cli.parse(["--env", "Hopper-v4", "--preset", "paper"])[0].eval_episodes == 10
+    assert cli.parse(["--env", "ant", "--eval-episodes", "10"])[0].eval_episodes == 10
+    assert cli.parse(["--env", "inverted_pendulum", "--preset", "smoke"])[0].eval_episodes == 4
+
+
 def test_ant_presets_exact_density_is_dropped_where_the_run_has_no_flow_log_prob():
     # the SAC mode and the other algorithms run on ant's preset; the flag itself stays refused
     sac = cli.parse(["--env", "ant", "--actor", "gaussian", "--critic", "mean"])[0]
