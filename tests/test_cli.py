@@ -302,7 +302,7 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert not cli.parse(["--env", "ant", "--no-critic-layer-norm"])[0].critic_layer_norm
 
 
-def test_locomotion_evals_average_brax_s_128_episodes():
+def test_locomotion_evals_average_128_episodes_as_brax_does():
     # as Brax's PPO and SAC evaluate (num_eval_envs=128), so best-eval figures set beside theirs
     # carry the same noise; --preset paper at the env's scale keeps it, the v4 protocol takes 10
     for env in ("ant", "humanoid", "halfcheetah", "Ant-v4"):

@@ -23,7 +23,7 @@ from fpdrl_mjx.config import TRACES
 from fpdrl_mjx.networks.base import row_keys, standard_normal_logpdf
 
 __all__ = [
-    "JvpFn", "MAX_UNROLL", "TRACE_MODES", "VelocityFn", "draw_probes", "euler_folds",
+    "JvpFn", "MAX_UNROLL", "VelocityFn", "draw_probes", "euler_folds",
     "euler_step_density", "flow_integrate", "flow_sample_and_logprob", "linearized",
     "resolve_trace", "time_grid", "unroll_for",
 ]  # fmt: skip
@@ -34,15 +34,13 @@ VelocityFn = Callable[[jax.Array, jax.Array], jax.Array]
 # and, row by row, its JVP J_i x_i along each tangent (a [P, 1, d] tangent: the same x every row)
 JvpFn = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
-TRACE_MODES = TRACES  # the one list of the modes, in the (jax-free) config module
-
 MAX_UNROLL = 8  # flow_steps up to this are unrolled (see unroll_for)
 
 
 def resolve_trace(trace: str, action_dim: int, auto_exact_max_dim: int = 6) -> str:
     """Map "auto" to "exact" (d <= auto_exact_max_dim) or "hutchinson"; validate the others."""
-    if trace not in TRACE_MODES:
-        raise ValueError(f"trace must be one of {TRACE_MODES}, got {trace!r}")
+    if trace not in TRACES:  # the one list of the modes, in the (jax-free) config module
+        raise ValueError(f"trace must be one of {TRACES}, got {trace!r}")
     if trace == "auto":
         return "exact" if action_dim <= auto_exact_max_dim else "hutchinson"
     return trace
