@@ -31,7 +31,6 @@ BatchRenorm, a sinusoidal time embedding, a learned state encoder ahead of Flow-
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,15 +39,9 @@ import jax
 import jax.numpy as jnp
 
 from fpdrl_mjx.networks.base import Actor, Params, row_keys, standard_normal_logpdf, tanh_squash
+from fpdrl_mjx.networks.velocity import sinusoidal_time_features
 
 VELOCITIES = ("transformer", "gru")
-
-
-def _time_features(t: jax.Array, num: int) -> jax.Array:
-    """t[B] in [0, 1] -> [B, num] sin/cos at geometric frequencies 1..1000."""
-    freqs = jnp.exp(jnp.linspace(0.0, math.log(1000.0), num // 2, dtype=t.dtype))
-    ang = t[:, None] * freqs
-    return jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1)
 
 
 def _mlp(layers: Sequence[nn.Module], x: jax.Array, act) -> jax.Array:
@@ -63,7 +56,8 @@ class _TimeEmbed(nn.Module):
 
     @nn.compact
     def __call__(self, t: jax.Array) -> jax.Array:
-        h = nn.silu(nn.Dense(self.d_model, dtype=self.dtype)(_time_features(t, self.d_model)))
+        features = sinusoidal_time_features(t, self.d_model)
+        h = nn.silu(nn.Dense(self.d_model, dtype=self.dtype)(features))
         return nn.Dense(self.d_model, dtype=self.dtype)(h)
 
 
