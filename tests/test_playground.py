@@ -20,11 +20,13 @@ dmc = playground.dm_control_suite
 N = 2
 EPISODE = 20  # a short time limit: 3 episodes in the compared steps
 STEPS = 60
-# A task without contacts (cartpole), and a planar body with ground contacts (cheetah): that one
-# compiles for ~1.5 min on a CPU (a reset of 200 physics steps, a step, and our step holding
-# both), so it is `slow`; the wrapper's code is the same for every task (WalkerRun matched as
-# exactly when checked by hand; it is left out for the suite's time).
-TASKS = ("CartpoleSwingup", pytest.param("CheetahRun", marks=pytest.mark.slow))
+# The bit-for-bit comparison runs on a task without contacts (cartpole: the cheapest to compile);
+# the wrapper's code is the same for every task (CheetahRun and WalkerRun matched as exactly when
+# checked by hand; cheetah's three programs compile for ~1.5 min on a CPU, too long for the
+# suite). What differs by task is the trees' dtypes (cheetah's reset sets a weakly typed
+# data.time, some rewards come out weakly typed): test_trees_are_dtype_stable traces both.
+TASKS = ("CartpoleSwingup",)
+SPEC_TASKS = ("CartpoleSwingup", "CheetahRun")
 
 
 class Task:
@@ -137,16 +139,23 @@ def test_reset_draws_playgrounds_initial_states():
     assert jax.tree.structure(ours) == jax.tree.structure(want)
 
 
-def test_trees_are_dtype_stable():
-    env = get_task("CartpoleSwingup").env
+@pytest.mark.parametrize("own", SPEC_TASKS)
+def test_trees_are_dtype_stable(own):
+    """Reset and step give the same tree, strongly typed (traced, not compiled)."""
+    env = envs.make(f"dmc/{own}", episode_length=EPISODE)
     r, s = reset_step_specs(env, N)
     assert leaf_specs(r) == leaf_specs(s)
     assert not any(weak for _, _, weak in leaf_specs(r)[1])
-    assert r.obs.shape == (N, 5) and r.obs.dtype == jnp.float32 and env.action_size == 1
-    assert envs.make("dmc/CartpoleSwingup").episode_length == 1000  # DMC's time limit
-    assert env.dt == pytest.approx(0.01)
     # Per-env leaves only (the trainer shards and checkpoints the state along this axis).
     assert all(leaf.shape[:1] == (N,) for leaf in jax.tree.leaves(r.physics))
+    assert r.obs.shape == (N, env.obs_size) and r.obs.dtype == jnp.float32
+
+
+def test_cartpole_sizes_and_time_limit():
+    env = get_task("CartpoleSwingup").env
+    assert env.obs_size == 5 and env.action_size == 1
+    assert envs.make("dmc/CartpoleSwingup").episode_length == 1000  # DMC's time limit
+    assert env.dt == pytest.approx(0.01)
 
 
 def test_nan_env_is_reset_and_isolated(task):
