@@ -79,14 +79,15 @@ case "${1:-1}" in
   23) # issue 25's goal: the default command on ENV (ant; humanoid next), one seed (SEED) a call
       # with the card to itself, MINUTES (9: the longest a call allows) with the compile
       # included; three calls (SEED=0, 1, 2), then Brax PPO on the same card for as long (block
-      # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=200000000). FLAGS: more flags, TAG: a name for
-      # them (humanoid takes ant's flow and critic settings, not measured against its own; against its preset
-      # before them: TAG=before FLAGS="--actor-batch-size 8192 --flow-steps 4 --trace auto
-      # --actor-log-prob trace --num-layers 2 --no-critic-layer-norm"; a user's first run, no
-      # compile cache: TAG=cold FLAGS="--compile-cache off" MINUTES=5.5). An eval every 1M env
-      # steps (~1.5 s each at 10 episodes; the presets' 128 not yet timed); the run dir comes back as
-      # $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join with
-      # python -m fpdrl_mjx.report goal_* --at-minutes 5 9
+      # 4: TRAINERS=brax_ppo MINUTES=9 PPO_STEPS=280000000). FLAGS: more flags, TAG: a name for
+      # them (humanoid takes ant's flow and critic settings, not measured against its own;
+      # against its preset before them: TAG=before FLAGS="--actor-batch-size 8192
+      # --flow-steps 4 --trace auto --actor-log-prob trace --num-layers 2
+      # --no-critic-layer-norm"; a user's first run, no compile cache: TAG=cold
+      # FLAGS="--compile-cache off" MINUTES=5.5). An eval every 1M env steps (~1.5 s each at 10
+      # episodes; the presets' 128 not yet timed: the records' eval_time_s); the run dir comes
+      # back as $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join
+      # with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
       train "$name" "${MINUTES:-9}" ckpt -- --env "${ENV:-ant}" --seed "${SEED:-0}" \
         --eval-every 1048576 ${FLAGS:-} ;;
