@@ -159,15 +159,17 @@ case "${1:-1}" in
           "${MINUTES:-2}" - -- --env ant --num-envs 2048 --eval-every 2097152 --compile-cache "$dir"
       done ;;
   27) # issue 25: the cold start's compile by XLA:GPU setting (59-114 s of the goal's 5 minutes).
-      # Each of VARIANTS runs the default ant command cold (--compile-cache off) for MINUTES
-      # (1.75) without evals (the record of a chunk past the deadline would wait for the eval's
-      # compile), XLA_FLAGS set to: default (XLA's own), notriton (cuBLAS for every GEMM: no
+      # Each of VARIANTS runs the default ant command cold (--compile-cache off) for CHUNKS (5)
+      # chunks, not a wall-clock (a compile of ~115 s would outlast a short one), without evals,
+      # XLA_FLAGS set to: default (XLA's own), notriton (cuBLAS for every GEMM: no
       # Triton tilings to autotune), notriton0 (that, and no autotuning: cuBLAS's heuristic
       # picks), tune1 (autotuning without its buffer initialisation and result checks; XLA's
-      # default level is 4), par (LLVM modules compiled on 16 threads). Four fit a call; the
-      # next call: VARIANTS="default par". One line each: compile_s, the first record's
+      # default level is 4), par (LLVM modules compiled on 16 threads). A variant starts only
+      # with 170 s of the call's 600 left; the next call: VARIANTS="default par" (or those
+      # not reached). One line each: compile_s, the first record's
       # wall-clock, median updates/s and env-steps/s; the run dirs come back as $OUT/xla_*.tgz
       for v in ${VARIANTS:-default notriton notriton0 tune1}; do
+        if [ "$SECONDS" -gt 430 ]; then echo "== $v: not reached (${SECONDS} s into the call)"; continue; fi
         case $v in
           default) f="" ;;
           notriton) f="--xla_gpu_enable_triton_gemm=false" ;;
@@ -181,7 +183,8 @@ case "${1:-1}" in
         echo "== $v: XLA_FLAGS=$xf"
         (
           if [ -n "$xf" ]; then export XLA_FLAGS="$xf"; else unset XLA_FLAGS; fi
-          train "xla_$v" "${MINUTES:-1.75}" - -- --env ant --eval-episodes 0 --compile-cache off
+          train "xla_$v" 2.8 - -- --env ant --eval-episodes 0 --compile-cache off \
+            --total-steps $((262144 * ${CHUNKS:-5}))
         )
         python3 - "$OUT/xla_$v.tgz" <<'PY'
 import json, statistics, sys, tarfile
