@@ -164,11 +164,12 @@ case "${1:-1}" in
       # XLA_FLAGS set to: default (XLA's own), notriton (cuBLAS for every GEMM: no
       # Triton tilings to autotune), notriton0 (that, and no autotuning: cuBLAS's heuristic
       # picks), tune1 (autotuning without its buffer initialisation and result checks; XLA's
-      # default level is 4), par (LLVM modules compiled on 16 threads). A variant starts only
-      # with 170 s of the call's 600 left; the next call: VARIANTS="default par" (or those
-      # not reached). One line each: compile_s, the first record's
+      # default level is 4), par (LLVM modules compiled on 16 threads). Autotuning off left
+      # the compile as long (block 26: 91.9 s), so par and notriton come first. A variant
+      # starts only with 170 s of the call's 600 left; the next call: those not reached
+      # (VARIANTS="default notriton0 ..."). One line each: compile_s, the first record's
       # wall-clock, median updates/s and env-steps/s; the run dirs come back as $OUT/xla_*.tgz
-      for v in ${VARIANTS:-default notriton notriton0 tune1}; do
+      for v in ${VARIANTS:-default par notriton tune1}; do
         if [ "$SECONDS" -gt 430 ]; then echo "== $v: not reached (${SECONDS} s into the call)"; continue; fi
         case $v in
           default) f="" ;;
