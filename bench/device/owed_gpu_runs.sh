@@ -15,7 +15,7 @@ train() {
   shift 4
   timeout "$(python3 -c "print(int(60 * $minutes + 25))")" python run.py --max-minutes "$minutes" \
     --total-steps 400000000 --checkpoint-every 0 --no-checkpoint-buffer --run-dir "$OUT/$name" "$@" \
-    2>&1 | grep -v -iE "warn|warp" | tail -4
+    2>&1 | if [ -n "${LOG_TO:-}" ]; then tee "$LOG_TO"; else cat; fi | grep -v -iE "warn|warp" | tail -4
   if [ "$keep" = ckpt ]; then
     (cd "$OUT" && tar czf "${name}_ckpt.tgz" "$name/checkpoints")
   fi
@@ -184,9 +184,19 @@ case "${1:-1}" in
         echo "== $v: XLA_FLAGS=$xf"
         (
           if [ -n "$xf" ]; then export XLA_FLAGS="$xf"; else unset XLA_FLAGS; fi
+          if [ "$v" = default ]; then  # XLA:GPU's own timers of its compile's phases
+            export TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1
+            export LOG_TO="$OUT/xla_log.txt"
+          fi
           train "xla_$v" 2.8 - -- --env ant --eval-episodes 0 --compile-cache off \
             --total-steps $((262144 * ${CHUNKS:-5}))
         )
+        if [ -f "$OUT/xla_log.txt" ]; then  # keep the timers' lines only
+          grep -E " time: " "$OUT/xla_log.txt" | sed -E 's/^[^]]*\] //' | cut -c1-240 > "$OUT/xla_timers.txt"
+          rm "$OUT/xla_log.txt"
+          echo "XLA timers: $(wc -l < "$OUT/xla_timers.txt") lines; the longest:"
+          python3 bench/device/longest_timers.py "$OUT/xla_timers.txt"
+        fi
         python3 - "$OUT/xla_$v.tgz" <<'PY'
 import json, statistics, sys, tarfile
 with tarfile.open(sys.argv[1]) as t:
