@@ -166,11 +166,12 @@ case "${1:-1}" in
       # picks), tune1 (autotuning without its buffer initialisation and result checks; XLA's
       # default level is 4), par (LLVM modules compiled on 16 threads). Autotuning off left
       # the compile as long (block 26: 91.9 s), so par and notriton come first. A variant
-      # starts only with 170 s of the call's 600 left; the next call: those not reached
+      # starts only while the call is at most LAST_START (430) s in (170 s of 600 left; lower it
+      # for a call with less device time); the next call: those not reached
       # (VARIANTS="default notriton0 ..."). One line each: compile_s, the first record's
       # wall-clock, median updates/s and env-steps/s; the run dirs come back as $OUT/xla_*.tgz
       for v in ${VARIANTS:-default par notriton tune1}; do
-        if [ "$SECONDS" -gt 430 ]; then echo "== $v: not reached (${SECONDS} s into the call)"; continue; fi
+        if [ "$SECONDS" -gt "${LAST_START:-430}" ]; then echo "== $v: not reached (${SECONDS} s into the call)"; continue; fi
         case $v in
           default) f="" ;;
           notriton) f="--xla_gpu_enable_triton_gemm=false" ;;
