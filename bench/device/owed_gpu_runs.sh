@@ -164,20 +164,19 @@ case "${1:-1}" in
       # XLA_FLAGS set to: default (XLA's own), notriton (cuBLAS for every GEMM: no
       # Triton tilings to autotune), notriton0 (that, and no autotuning: cuBLAS's heuristic
       # picks), tune1 (autotuning without its buffer initialisation and result checks; XLA's
-      # default level is 4), par (LLVM modules compiled on 16 threads). Autotuning off left
-      # the compile as long (block 26: 91.9 s), so par and notriton come first. A variant
+      # default level is 4). Measured on an H100 (BENCHMARKS.md, 2026-12-24): each faster
+      # compile costs more in updates/s than it saves, so XLA's defaults stay. A variant
       # starts only while the call is at most LAST_START (430) s in (170 s of 600 left; lower it
-      # for a call with less device time); the next call: those not reached
-      # (VARIANTS="default notriton0 ..."). One line each: compile_s, the first record's
+      # for a call with less device time); the next call: those not reached, named in VARIANTS.
+      # One line each: compile_s, the first record's
       # wall-clock, median updates/s and env-steps/s; the run dirs come back as $OUT/xla_*.tgz
-      for v in ${VARIANTS:-default par notriton tune1}; do
+      for v in ${VARIANTS:-default notriton tune1 notriton0}; do
         if [ "$SECONDS" -gt "${LAST_START:-430}" ]; then echo "== $v: not reached (${SECONDS} s into the call)"; continue; fi
         case $v in
           default) f="" ;;
           notriton) f="--xla_gpu_enable_triton_gemm=false" ;;
           notriton0) f="--xla_gpu_enable_triton_gemm=false --xla_gpu_autotune_level=0" ;;
           tune1) f="--xla_gpu_autotune_level=1" ;;
-          par) f="--xla_gpu_enable_llvm_module_compilation_parallelism=true --xla_gpu_force_compilation_parallelism=16" ;;
           *) echo "unknown variant $v"; continue ;;
         esac
         xf="${XLA_FLAGS:-} $f"
