@@ -29,3 +29,17 @@ def test_the_longest_timers_in_seconds_longest_first():
         "Compiling [jit_copy] for CPU using JIT",
     ]
     assert [round(s, 4) for s, _ in rows] == [150.0, 14.3, 0.0269]
+
+
+def test_totals_sum_each_label_with_its_count():
+    lines = [
+        *LINES,
+        "Compiling [jit_copy] for CPU using JIT time: 3.1 ms (3100 us) (cumulative: 38 ms)",
+    ]
+    rows = longest_timers.totals(lines, 2)
+    assert [(label, count) for _, count, label in rows] == [
+        ("Compiling [jit_init] for CPU using JIT", 1),
+        ("Running HLO passes on [jit_train_chunk] for CPU", 1),
+    ]
+    copy = [r for r in longest_timers.totals(lines, 9) if r[2].startswith("Compiling [jit_copy]")]
+    assert [(round(t, 4), c) for t, c, _ in copy] == [(0.03, 2)]

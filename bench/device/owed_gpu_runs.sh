@@ -194,7 +194,7 @@ case "${1:-1}" in
         if [ -f "$OUT/xla_log.txt" ]; then  # keep the timers' lines only
           grep -E " time: " "$OUT/xla_log.txt" | sed -E 's/^[^]]*\] //' | cut -c1-240 > "$OUT/xla_timers.txt"
           rm "$OUT/xla_log.txt"
-          echo "XLA timers: $(wc -l < "$OUT/xla_timers.txt") lines; the longest:"
+          echo "XLA timers: $(wc -l < "$OUT/xla_timers.txt") lines"
           python3 bench/device/longest_timers.py "$OUT/xla_timers.txt"
         fi
         python3 - "$OUT/xla_$v.tgz" <<'PY'
