@@ -4,7 +4,8 @@ for the eval program's compile.
 The eval program compiles on a thread while the first chunks run (`compiling.EvalProgram`). An
 eval due before it is ready runs later, on a copy of the policy it was due for and with the key
 of that env step, so it returns what an eval run at once would have; the records from it on
-are held back until it has run, so metrics.jsonl keeps its order. A copy is taken because the
+are held back until it has run, so metrics.jsonl keeps its order (the console shows each chunk's
+training numbers at once, and the eval when it comes). A copy is taken because the
 next chunk consumes (donates) the state. Held evals run at the first chunk end with the program
 ready, and always before a checkpoint and at the run's end (waiting for the compile there), so
 the records on disk reach every saved step.

@@ -153,13 +153,9 @@ class Progress:
         if self.enabled and self.interactive:
             self._start_bar(start_steps)
 
-    def update(self, env_steps: int, info: Mapping[str, Any] | None = None) -> None:
-        """Record progress after a chunk; prints/refreshes as the mode allows."""
-        if not self.enabled or self._closed:
-            return
-        now = self._clock()
-        info = info or {}
-        self._steps = int(env_steps)
+    def note(self, info: Mapping[str, Any]) -> None:
+        """Take the values in `info` (an eval that ran after its chunk was shown) without
+        moving the step count or printing; the next update shows them."""
         for k in _INFO_KEYS:
             v = info.get(k)
             if v is not None:
@@ -167,6 +163,15 @@ class Progress:
         for k in _SWEEP_KEYS:
             if info.get(k) is not None:
                 self._sweep[k] = info[k]
+
+    def update(self, env_steps: int, info: Mapping[str, Any] | None = None) -> None:
+        """Record progress after a chunk; prints/refreshes as the mode allows."""
+        if not self.enabled or self._closed:
+            return
+        now = self._clock()
+        info = info or {}
+        self._steps = int(env_steps)
+        self.note(info)
         compile_s = info.get("compile_s")
         if compile_s is not None and not self._compiled:
             self.compile_done(float(compile_s))

@@ -37,6 +37,9 @@ from fpdrl_mjx.setup import (
     setup,
 )
 
+# What a late eval adds to the console line (its chunk's training numbers were shown at once).
+EVAL_PROGRESS_KEYS = ("eval_return", "variants", "eval_best", "eval_worst")
+
 
 @dataclass
 class Result:
@@ -128,7 +131,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     # how Brax's progress times count); a resumed run continues its clock.
     wall0 = t0 - (rundir.last_wall_time(run_dir, start) if resuming else 0.0)
     iters_done = start // cfg.num_envs
-    env_steps, chunks_done, gap_noted = start, 0, False
+    env_steps, chunks_done, gap_noted, held_noted = start, 0, False, False
     # Only an estimated log pi (the flow's trace modes) can part from the true one.
     traced_logp = s.programs.actor.has_density and not s.programs.actor.exact_log_prob
     evals = EvalQueue(cfg, eval_fn)
@@ -143,7 +146,9 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
         if evs is not None:
             result.last_eval = evs[0] if len(evs) == 1 else mean_of(evs)
         shown = records[0] if len(records) == 1 else mean_of(records)
-        progress.update(int(shown["env_steps"]), progress_info(cfg, shown, records))
+        # The chunk's own numbers went to the console at its end; an eval may come later.
+        info = progress_info(cfg, shown, records)
+        progress.note({k: info[k] for k in EVAL_PROGRESS_KEYS if k in info})
         note = entropy_gap_note(shown) if traced_logp and not gap_noted else None
         if note is not None:  # once a run: the per-chunk numbers are in metrics.jsonl
             progress.log_line(note)
@@ -175,6 +180,15 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 save = schedule.checkpoint_due(env_steps, last or stopping)
                 for done in evals.take(wait=last or stopping or save):
                     log(done)
+                if evals.holding and not held_noted:  # only while the eval program compiles
+                    progress.log_line(
+                        f"the eval at env step {env_steps} runs once its program has compiled; "
+                        "training goes on"
+                    )
+                    held_noted = True
+                # Training's numbers at once, whether or not the chunk's records wait for an eval.
+                shown = records[0] if len(records) == 1 else mean_of(records)
+                progress.update(env_steps, progress_info(cfg, shown, records))
                 if save:
                     ckpt.save(env_steps, state, config=cfg.to_dict())
                 if stopping or (last and not schedule.finished(iters_done)):

@@ -123,6 +123,21 @@ def test_progress_final_step_always_prints(capsys: pytest.CaptureFixture[str]) -
     assert capsys.readouterr().out == ""  # nothing pending at close
 
 
+def test_note_takes_a_late_eval_without_printing_or_moving_the_steps(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    clock = FakeClock()
+    p = Progress(1000, interactive=False, print_every_s=0.0, clock=clock)
+    p.update(300, {"train_return": 5.0})
+    capsys.readouterr()
+    p.note({"eval_return": 42.0})  # the eval of an earlier chunk, run once its program was ready
+    assert capsys.readouterr().out == ""
+    clock.t = 1.0
+    p.update(400, {"train_return": 6.0})
+    out = capsys.readouterr().out
+    assert "step 400/1000" in out and "eval 42.0" in out and "train 6.0" in out
+
+
 def test_progress_close_without_pending_prints_nothing(capsys: pytest.CaptureFixture[str]) -> None:
     with Progress(100, interactive=False, clock=FakeClock()):
         pass

@@ -36,6 +36,7 @@ from fpdrl_mjx.config import Config, RunControl, flag
 from fpdrl_mjx.eval_queue import EvalQueue
 from fpdrl_mjx.metrics import read_metrics
 from fpdrl_mjx.presets import preset_for
+from fpdrl_mjx.progress import Progress
 from fpdrl_mjx.records import TIMING_KEYS, Diverged, entropy_gap_note
 from fpdrl_mjx.setup import Setup, chunk_lengths, setup
 
@@ -187,10 +188,33 @@ def test_an_eval_due_while_its_program_compiles_runs_later_on_that_policy(
             return out
 
     monkeypatch.setattr(train, "EvalQueue", Spy)
+    shown: list[tuple[int, float | None]] = []  # (env steps, eval return) of each update
+    lines: list[str] = []
+
+    class Console(Progress):  # a console's, whatever the run's quiet says; lines kept
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **{**kwargs, "enabled": True, "interactive": False})
+
+        def update(self, env_steps, info=None):
+            super().update(env_steps, info)
+            shown.append((env_steps, self._latest.get("eval_return")))
+
+        def log_line(self, msg):
+            lines.append(msg)
+
+    monkeypatch.setattr(train, "Progress", Console)
     cfg = dataclasses.replace(cfg_a, run_dir=str(tmp_path / "late"), checkpoint_every=0)
     late = train.train(cfg, quiet=True)
     c = CHUNK
     assert batches == [[c], [2 * c], [], [], [3 * c, 4 * c, 5 * c], [6 * c]]
+    # The console shows every chunk at its end, held or not, and the late eval once it has run.
+    late_eval = next(r["eval_return"] for r in late.records if "eval_return" in r)
+    assert shown[:5] == [(c, None), (2 * c, None), (3 * c, None), (4 * c, None), (5 * c, late_eval)]
+    assert [k for k, _ in shown] == [c * k for k in range(1, 7)]
+    held = [m for m in lines if m.startswith("the eval at")]
+    assert held == [
+        f"the eval at env step {3 * c} runs once its program has compiled; training goes on"
+    ]
     np.testing.assert_equal(without_timing(late.records), without_timing(a.records))
     on_disk = read_metrics(Path(cfg.run_dir) / "metrics.jsonl")
     assert [r["env_steps"] for r in on_disk] == [c * k for k in range(1, 7)]
