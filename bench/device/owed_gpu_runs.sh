@@ -84,13 +84,14 @@ case "${1:-1}" in
       # against its preset before them: TAG=before FLAGS="--actor-batch-size 8192
       # --flow-steps 4 --trace auto --actor-log-prob trace --num-layers 2
       # --no-critic-layer-norm"; a user's first run, no compile cache: TAG=cold
-      # FLAGS="--compile-cache off" MINUTES=5.5). An eval every 1M env steps (1.55 s each at 128
-      # episodes on an H200, as at 10); the run dir comes back as
-      # $OUT/goal_<env>_seed<S>[_<TAG>].tgz: unpack the calls' archives here and join with
-      # python -m fpdrl_mjx.report goal_* --at-minutes 5 9
+      # FLAGS="--compile-cache off" MINUTES=5.5). An eval every 1M env steps (1.6 s each at 128
+      # episodes on an H100 or H200); the run dir comes back as
+      # $OUT/goal_<env>_seed<S>[_<TAG>].tgz and its console log (the compile times, the eval
+      # program's among them) as the same name's .log: unpack the calls' archives here and join
+      # them with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
       name=goal_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
-      train "$name" "${MINUTES:-9}" ckpt -- --env "${ENV:-ant}" --seed "${SEED:-0}" \
-        --eval-every 1048576 ${FLAGS:-} ;;
+      LOG_TO="${LOG_TO:-$OUT/$name.log}" train "$name" "${MINUTES:-9}" ckpt -- --env "${ENV:-ant}" \
+        --seed "${SEED:-0}" --eval-every 1048576 ${FLAGS:-} ;;
   24) # issue 25: what held the flow back per update on ant after ~8M env steps before the
       # critics' LayerNorm (its train return plateaued near 2,100): the ant preset with one of
       # FP-DRL's two networks swapped, each with the card to itself: the Gaussian actor with the
