@@ -17,6 +17,7 @@ Harnesses, rerun whenever the code changes:
 - `profile_loop`: where the whole loop's time goes, named scope by named scope (a profile).
 - `profile_step`: where one MJX env step's time goes, stage by stage and kernel by kernel.
 - `env_step`: raw MJX stepping, variant by variant (Brax's pipeline, ours, XLA flags, Warp).
+- `eval_beside`: an eval's cost in its own program against its envs stepped beside training's.
 - `logprob`: the flow actor's log-prob cost, trace mode x action dim x matmul dtype.
 
 Probes, `bench/probes/` (`python -m bench.probes.NAME`): one-off investigations whose result

@@ -1,0 +1,146 @@
+"""An eval's cost in its own program, against its envs stepped beside training's in one batch.
+
+A run's eval (`evaluate.py`) steps E envs for the episode length in a program of its own, the
+chunks waiting meanwhile; on a GPU a physics step at E envs is mostly launch latency, so an
+eval of 128 episodes costs about what 1,000 training env steps do. Evaluating beside training
+would step the eval envs in the training's own env step instead: the eval rows' states joined to
+the N training envs', N + S x E rows stepped at once, split again; each of S slots acts with the
+policy's mode on a frozen copy of the actor (an eval every `eval_every` env steps, one episode
+of `episode_length` steps each: S = ceil(episode_length / iterations between evals)).
+
+For the config `run.py` makes of the flags after `--` (the env's preset by default), it times
+
+  eval     the run's eval program (`setup.make_eval_fn`), one call: E episodes
+  train    `--steps` vectorised steps of the N training envs, acting with the policy's samples
+  beside   the same steps with S x E eval rows joined, acting with the S frozen copies' modes
+
+and prints what an eval costs each way: the program's seconds, against the extra ms a step
+(beside - train) times the steps between two evals. Run, not asserted; on the GPU:
+
+    python -m bench.eval_beside --out $OUT/eval_beside.json -- --env ant
+    python -m bench.eval_beside --steps 20 -- --env inverted_pendulum --preset smoke   # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+
+def best_of(fn, args, repeats: int) -> tuple[float, float]:
+    """(first call's seconds, compile included; the median of `repeats` calls after it)."""
+    import jax
+
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return first, sorted(times)[len(times) // 2]
+
+
+def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from fpdrl_mjx import cli
+    from fpdrl_mjx.setup import eval_key, make_eval_fn, setup
+
+    s = setup(*cli.parse(run_flags))
+    cfg, env, pr = s.cfg, s.env, s.programs
+    if cfg.num_members() != 1 or cfg.eval_episodes < 1 or cfg.eval_every < 1:
+        raise SystemExit("eval_beside: one member (no --num-seeds / --sweep), and evals")
+    state = s.init_state()
+    params, ns = state.learner.actor, state.obs_norm
+    n, e, length = cfg.num_envs, cfg.eval_episodes, env.episode_length
+    iters_between = max(cfg.eval_every // n, 1)
+    slots = math.ceil(length / iters_between)
+    frozen = jax.tree.map(lambda x: jnp.stack([x] * slots), params)  # one copy a slot
+    train_envs = env.reset(jax.random.PRNGKey(1), n)
+    eval_envs = env.reset(jax.random.PRNGKey(2), slots * e)
+
+    def join(a, b):  # a's rows, then b's; the env's one constant key stays a's
+        rows = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a.replace(key=None),
+                            b.replace(key=None))  # fmt: skip
+        return rows.replace(key=a.key)
+
+    def split(both):
+        rows = both.replace(key=None)
+        head, tail = (jax.tree.map(lambda x: x[:n], rows), jax.tree.map(lambda x: x[n:], rows))
+        return head.replace(key=both.key), tail.replace(key=both.key)
+
+    def eval_actions(obs):
+        per_slot = obs.reshape(slots, e, -1)
+        acts = jax.vmap(pr.policy_mode, (0, None, 0))(frozen, ns, per_slot)
+        return acts.reshape(slots * e, -1)
+
+    @jax.jit
+    def train_only(envs, key):
+        def body(es, k):
+            return env.step(es, pr.policy_sample(params, ns, es.obs, k)), None
+
+        return jax.lax.scan(body, envs, jax.random.split(key, steps))[0]
+
+    @jax.jit
+    def beside(envs, evs, key):
+        def body(carry, k):
+            es, ev = carry
+            actions = jnp.concatenate(
+                [pr.policy_sample(params, ns, es.obs, k), eval_actions(ev.obs)]
+            )
+            return split(env.step(join(es, ev), actions)), None
+
+        return jax.lax.scan(body, (envs, evs), jax.random.split(key, steps))[0]
+
+    eval_fn = make_eval_fn(s)
+    key = jax.random.PRNGKey(3)
+    eval_first, eval_s = best_of(eval_fn, (params, ns, eval_key(cfg, 0)), repeats)
+    train_first, train_s = best_of(train_only, (train_envs, key), repeats)
+    beside_first, beside_s = best_of(beside, (train_envs, eval_envs, key), repeats)
+    extra_ms = 1000 * (beside_s - train_s) / steps
+    return {
+        "env": cfg.env, "num_envs": n, "eval_episodes": e, "episode_length": length,
+        "slots": slots, "iters_between_evals": iters_between, "steps": steps,
+        "device": jax.devices()[0].device_kind,
+        "eval_program_s": eval_s, "eval_compile_plus_first_s": eval_first,
+        "eval_ms_per_step": 1000 * eval_s / length,
+        "train_ms_per_step": 1000 * train_s / steps, "train_compile_plus_first_s": train_first,
+        "beside_ms_per_step": 1000 * beside_s / steps, "beside_compile_plus_first_s": beside_first,
+        "beside_extra_ms_per_step": extra_ms,
+        "beside_s_per_eval": extra_ms * iters_between / 1000,
+    }  # fmt: skip
+
+
+def main() -> int:
+    argv = sys.argv[1:]
+    split = argv.index("--") if "--" in argv else len(argv)
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=200, help="vectorised steps a timed call")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", type=Path, default=Path("eval_beside.json"))
+    a = p.parse_args(argv[:split])
+    if a.steps < 1 or a.repeats < 1:
+        p.error("--steps and --repeats must be at least 1")
+    row = measure(argv[split + 1 :] or ["--env", "ant"], a.steps, a.repeats)
+    a.out.write_text(json.dumps(row, indent=1))
+    print(f"\n{row['env']} on {row['device']}: {row['num_envs']} envs, an eval of "
+          f"{row['eval_episodes']} episodes every {row['iters_between_evals']} steps "
+          f"({row['slots']} slots beside)")  # fmt: skip
+    print(f"  eval program      {row['eval_program_s']:.3f} s an eval "
+          f"({row['eval_ms_per_step']:.2f} ms a step)")  # fmt: skip
+    print(f"  training envs     {row['train_ms_per_step']:.2f} ms a step")
+    extra, per_eval = row["beside_extra_ms_per_step"], row["beside_s_per_eval"]
+    print(f"  with eval rows    {row['beside_ms_per_step']:.2f} ms a step "
+          f"(+{extra:.3f} ms: {per_eval:.3f} s an eval)")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
