@@ -15,7 +15,9 @@ For the config `run.py` makes of the flags after `--` (the env's preset by defau
   beside   the same steps with S x E eval rows joined, acting with the S frozen copies' modes
 
 and prints what an eval costs each way: the program's seconds, against the extra ms a step
-(beside - train) times the steps between two evals. Run, not asserted; on the GPU:
+(beside - train) times the steps between two evals. Also the eval program compiled as init is,
+without XLA's GPU autotuning (beside training, its autotuned compile took 82 s on an H100, 3-4x
+its time on an idle card): its compile seconds and its speed. Run, not asserted; on the GPU:
 
     python -m bench.eval_beside --out $OUT/eval_beside.json -- --env ant
     python -m bench.eval_beside --steps 20 -- --env inverted_pendulum --preset smoke   # CPU
@@ -51,7 +53,7 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
     import jax.numpy as jnp
 
     from fpdrl_mjx import cli
-    from fpdrl_mjx.setup import eval_key, make_eval_fn, setup
+    from fpdrl_mjx.setup import INIT_COMPILER_OPTIONS, eval_key, make_eval_fn, setup
 
     s = setup(*cli.parse(run_flags))
     cfg, env, pr = s.cfg, s.env, s.programs
@@ -99,9 +101,14 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
 
         return jax.lax.scan(body, (envs, evs), jax.random.split(key, steps))[0]
 
-    eval_fn = make_eval_fn(s)
+    eval_fn, eval_args = make_eval_fn(s), (params, ns, eval_key(cfg, 0))
     key = jax.random.PRNGKey(3)
-    eval_first, eval_s = best_of(eval_fn, (params, ns, eval_key(cfg, 0)), repeats)
+    eval_first, eval_s = best_of(eval_fn, eval_args, repeats)
+    # The eval program as init is compiled (no GPU autotuning): its compile and its speed.
+    t = time.perf_counter()
+    untuned = eval_fn.lower(*eval_args).compile(compiler_options=INIT_COMPILER_OPTIONS)
+    untuned_compile_s = time.perf_counter() - t
+    untuned_s = best_of(untuned, eval_args, repeats)[1]
     train_first, train_s = best_of(train_only, (train_envs, key), repeats)
     beside_first, beside_s = best_of(beside, (train_envs, eval_envs, key), repeats)
     extra_ms = 1000 * (beside_s - train_s) / steps
@@ -111,6 +118,7 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
         "device": jax.devices()[0].device_kind,
         "eval_program_s": eval_s, "eval_compile_plus_first_s": eval_first,
         "eval_ms_per_step": 1000 * eval_s / length,
+        "eval_untuned_compile_s": untuned_compile_s, "eval_untuned_s": untuned_s,
         "train_ms_per_step": 1000 * train_s / steps, "train_compile_plus_first_s": train_first,
         "beside_ms_per_step": 1000 * beside_s / steps, "beside_compile_plus_first_s": beside_first,
         "beside_extra_ms_per_step": extra_ms,
@@ -135,6 +143,8 @@ def main() -> int:
           f"({row['slots']} slots beside)")  # fmt: skip
     print(f"  eval program      {row['eval_program_s']:.3f} s an eval "
           f"({row['eval_ms_per_step']:.2f} ms a step)")  # fmt: skip
+    print(f"  the same, untuned {row['eval_untuned_s']:.3f} s an eval "
+          f"(compiled in {row['eval_untuned_compile_s']:.1f} s)")  # fmt: skip
     print(f"  training envs     {row['train_ms_per_step']:.2f} ms a step")
     extra, per_eval = row["beside_extra_ms_per_step"], row["beside_s_per_eval"]
     print(f"  with eval rows    {row['beside_ms_per_step']:.2f} ms a step "
