@@ -65,8 +65,8 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
     iters_between = max(cfg.eval_every // n, 1)
     slots = math.ceil(length / iters_between)
     frozen = jax.tree.map(lambda x: jnp.stack([x] * slots), params)  # one copy a slot
-    train_envs = env.reset(jax.random.PRNGKey(1), n)
-    eval_envs = env.reset(jax.random.PRNGKey(2), slots * e)
+    train_envs = jax.jit(lambda k: env.reset(k, n))(jax.random.PRNGKey(1))
+    eval_envs = jax.jit(lambda k: env.reset(k, slots * e))(jax.random.PRNGKey(2))
 
     def join(a, b):  # a's rows, then b's; the env's one constant key stays a's
         rows = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a.replace(key=None),
