@@ -34,7 +34,7 @@ def measure(run_flags: list[str], num_envs: int, compile_: bool) -> dict:
     from fpdrl_mjx.setup import setup
 
     s = setup(*cli.parse([*run_flags, "--num-envs", str(num_envs)]))
-    cfg, state = s.cfg, s.abstract_state()
+    cfg, state = s.cfg, s.programs.abstract_state
     parts = {"buffer": state.buffer, "env": state.env, "learner": state.learner}
     row = {k: nbytes(v) for k, v in parts.items()}
     row["rest"] = nbytes(state) - sum(row.values())

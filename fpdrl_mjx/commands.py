@@ -25,7 +25,7 @@ def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, fl
     fresh run's first program: without it here, a run after this would compile it cold."""
     s = setup(cfg, control)
     with auto_warp_note(s.auto_warp):
-        state = s.abstract_state()
+        state = s.programs.abstract_state
         t = time.perf_counter()
         for iters in chunk_lengths(s.cfg, start_iters=0):
             s.programs.train_chunk.lower(state, s.hyper, iters).compile()
@@ -53,7 +53,7 @@ def evaluate_checkpoint(cfg: Config, control: RunControl) -> dict[str, Any]:
     s = setup(dataclasses.replace(cfg, eval_episodes=episodes), control)
     run_dir = Path(control.restore)
     with Checkpointer(run_dir, keep=cfg.keep_checkpoints, create=False) as ckpt:
-        state = ckpt.restore(s.abstract_state(), control.checkpoint_step)
+        state = ckpt.restore(s.programs.abstract_state, control.checkpoint_step)
     steps = int(np.max(state.env_steps))
     key = eval_key(s.cfg, steps)
     returns, lengths = jax.device_get(make_eval_fn(s)(state.learner.actor, state.obs_norm, key))

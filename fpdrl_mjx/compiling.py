@@ -71,12 +71,12 @@ class EvalProgram:
 
 def start_fresh(s: Setup, lengths: list[int], say) -> tuple[Any, dict[int, Any], float]:
     """A fresh run's state, from init, and its train_chunk programs at each chunk length,
-    compiled on a thread meanwhile from `Setup.abstract_state` (the shapes and layout init gives:
+    compiled on a thread meanwhile from `Programs.abstract_state` (the shapes and layout init gives:
     the programs `--compile-only` and a resume compile); returns (state, {length: program},
     compile seconds). An error in either is raised here; after one in init, a compile still
     running finishes on its thread (XLA's compile cannot be stopped midway)."""
     pool = ThreadPoolExecutor(1, thread_name_prefix="compile-train")
-    pending = pool.submit(lambda: compile_chunks(s, s.abstract_state(), lengths, say))
+    pending = pool.submit(lambda: compile_chunks(s, s.programs.abstract_state, lengths, say))
     try:
         state = s.init_state()
         fns, compile_s = pending.result()

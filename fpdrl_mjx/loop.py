@@ -73,7 +73,8 @@ class Programs:
     axis and metrics are [M]; the policy functions stay per member. `state_sharding` is the
     TrainState's layout on `mesh` (what init returns and a restore must reproduce),
     `abstract_state` its shapes with that layout (what train_chunk compiles for without a
-    state, and a restore's target)."""
+    state, and a restore's target: a checkpoint written on N devices restores onto this run's
+    M)."""
 
     init: Callable[[jax.Array, Hyper], TrainState]
     train_chunk: Callable[[TrainState, Hyper, int], tuple[TrainState, Metrics]]

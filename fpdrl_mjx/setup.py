@@ -38,11 +38,6 @@ class Setup:
     hyper: Hyper  # on the mesh, replicated
     auto_warp: bool
 
-    def abstract_state(self) -> Any:
-        """The TrainState's shapes with this run's mesh layout (`Programs.abstract_state`): a
-        restore target (a checkpoint written on N devices restores onto this run's M)."""
-        return self.programs.abstract_state
-
     def init_args(self) -> tuple[jax.Array, Any]:
         """The init program's arguments: the init key, replicated on the mesh, and the hyper."""
         key = jax.device_put(init_key(self.cfg), parallel.replicated(self.programs.mesh))
@@ -93,7 +88,9 @@ def check_memory(s: Setup) -> None:
     devices = s.programs.mesh.size
     per_device = 0.0
     for spec, leaf in zip(
-        jax.tree.leaves(s.programs.state_sharding), jax.tree.leaves(s.abstract_state()), strict=True
+        jax.tree.leaves(s.programs.state_sharding),
+        jax.tree.leaves(s.programs.abstract_state),
+        strict=True,
     ):
         split = any(p is not None for p in spec.spec)
         per_device += leaf.size * leaf.dtype.itemsize / (devices if split else 1)

@@ -97,7 +97,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     t0 = time.perf_counter()
     try:
         if resuming:
-            state = ckpt.restore(s.abstract_state(), control.checkpoint_step)
+            state = ckpt.restore(s.programs.abstract_state, control.checkpoint_step)
             start = int(np.max(state.env_steps))
             lengths = chunk_lengths(cfg, start // cfg.num_envs)
             chunk_fns, compile_s = compile_chunks(s, state, lengths[:1], say)

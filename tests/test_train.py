@@ -575,7 +575,7 @@ def test_a_fresh_start_compiles_train_chunk_while_init_runs(tmp_path, monkeypatc
     assert_trees_equal(state, serial)
     n, chunk = lengths[0], s.programs.train_chunk
     assert (
-        chunk.lower(s.abstract_state(), s.hyper, n).as_text()
+        chunk.lower(s.programs.abstract_state, s.hyper, n).as_text()
         == chunk.lower(serial, s.hyper, n).as_text()
     )
     state, metrics = fns[n](state, s.hyper)
@@ -590,7 +590,7 @@ def test_a_run_traces_init_once(tmp_path, num_seeds):
     env = CountingEnv(s.env)
     s = dataclasses.replace(s, env=env, programs=loop.build(s.cfg, env))
     assert env.resets == 1
-    abstract = s.abstract_state()
+    abstract = s.programs.abstract_state
     lowered = s.programs.init.lower(*s.init_args())
     assert env.resets == 1
     assert jax.tree.map(lambda x: (x.shape, x.dtype), abstract) == jax.tree.map(
