@@ -15,9 +15,11 @@ For the config `run.py` makes of the flags after `--` (the env's preset by defau
   beside   the same steps with S x E eval rows joined, acting with the S frozen copies' modes
 
 and prints what an eval costs each way: the program's seconds, against the extra ms a step
-(beside - train) times the steps between two evals. Also the eval program compiled as init is,
-without XLA's GPU autotuning (beside training, its autotuned compile took 82 s on an H100, 3-4x
-its time on an idle card): its compile seconds and its speed. Run, not asserted; on the GPU:
+(beside - train) times the steps between two evals; and whether an eval's episodes stepped
+beside training (its reset key, the program's policy) return what the program does. Also the
+eval program compiled as init is, without XLA's GPU autotuning (beside training, its autotuned
+compile took 82 s on an H100, 3-4x its time on an idle card): its compile seconds and its
+speed. Run, not asserted; on the GPU:
 
     python -m bench.eval_beside --out $OUT/eval_beside.json -- --env ant
     python -m bench.eval_beside --steps 20 -- --env inverted_pendulum --preset smoke   # CPU
@@ -59,6 +61,8 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
     cfg, env, pr = s.cfg, s.env, s.programs
     if cfg.num_members() != 1 or cfg.eval_episodes < 1 or cfg.eval_every < 1:
         raise SystemExit("eval_beside: one member (no --num-seeds / --sweep), and evals")
+    if not cfg.eval_deterministic:  # the comparison steps the eval rows with the policy's mode
+        raise SystemExit("eval_beside: a deterministic eval (the presets' own)")
     state = s.init_state()
     params, ns = state.learner.actor, state.obs_norm
     n, e, length = cfg.num_envs, cfg.eval_episodes, env.episode_length
@@ -101,6 +105,28 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
 
         return jax.lax.scan(body, (envs, evs), jax.random.split(key, steps))[0]
 
+    @jax.jit
+    def episode_beside(envs, key):
+        """An eval's episodes stepped beside training: its reset and its record-keeping are
+        `evaluate.make_evaluate`'s, one slot's rows, the live actor (the program's policy)."""
+        evs = env.reset(jax.random.split(key)[0], e)
+        zeros = jnp.zeros((e,), jnp.float32)
+
+        def body(carry, k):
+            es, ev, finished, ret, length = carry
+            actions = jnp.concatenate(
+                [pr.policy_sample(params, ns, es.obs, k), pr.policy_mode(params, ns, ev.obs)]
+            )
+            es, ev = split(env.step(join(es, ev), actions))
+            done = (ev.terminated | ev.truncated | ev.nan) & ~finished
+            ret = jnp.where(done, ev.done_return, ret)
+            length = jnp.where(done, ev.done_length.astype(jnp.float32), length)
+            return (es, ev, finished | done, ret, length), None
+
+        carry = (envs, evs, jnp.zeros((e,), bool), zeros, zeros)
+        keys = jax.random.split(jax.random.PRNGKey(4), env.episode_length)
+        return jax.lax.scan(body, carry, keys)[0][3:]
+
     eval_fn, eval_args = make_eval_fn(s), (params, ns, eval_key(cfg, 0))
     key = jax.random.PRNGKey(3)
     eval_first, eval_s = best_of(eval_fn, eval_args, repeats)
@@ -112,6 +138,16 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
     train_first, train_s = best_of(train_only, (train_envs, key), repeats)
     beside_first, beside_s = best_of(beside, (train_envs, eval_envs, key), repeats)
     extra_ms = 1000 * (beside_s - train_s) / steps
+    # Do the eval's envs stepped beside training return what the program does? (the same
+    # reset key and policy; the batch's size may change XLA's kernels, so floats may part)
+    returns, lengths = jax.device_get(eval_fn(*eval_args))
+    b_returns, b_lengths = jax.device_get(episode_beside(train_envs, eval_args[2]))
+    same = {
+        "beside_returns_equal": bool((returns == b_returns).all()),
+        "beside_lengths_equal": bool((lengths == b_lengths).all()),
+        "beside_return_max_abs_diff": float(abs(returns - b_returns).max()),
+        "eval_return_mean": float(returns.mean()), "beside_return_mean": float(b_returns.mean()),
+    }  # fmt: skip
     return {
         "env": cfg.env, "num_envs": n, "eval_episodes": e, "episode_length": length,
         "slots": slots, "iters_between_evals": iters_between, "steps": steps,
@@ -122,7 +158,7 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
         "train_ms_per_step": 1000 * train_s / steps, "train_compile_plus_first_s": train_first,
         "beside_ms_per_step": 1000 * beside_s / steps, "beside_compile_plus_first_s": beside_first,
         "beside_extra_ms_per_step": extra_ms,
-        "beside_s_per_eval": extra_ms * iters_between / 1000,
+        "beside_s_per_eval": extra_ms * iters_between / 1000, **same,
     }  # fmt: skip
 
 
@@ -139,7 +175,7 @@ def main() -> int:
     row = measure(argv[split + 1 :] or ["--env", "ant"], a.steps, a.repeats)
     a.out.write_text(json.dumps(row, indent=1))
     print(f"\n{row['env']} on {row['device']}: {row['num_envs']} envs, an eval of "
-          f"{row['eval_episodes']} episodes every {row['iters_between_evals']} steps "
+          f"{row['eval_episodes']} episodes every {row['iters_between_evals']} vectorised steps "
           f"({row['slots']} slots beside)")  # fmt: skip
     print(f"  eval program      {row['eval_program_s']:.3f} s an eval "
           f"({row['eval_ms_per_step']:.2f} ms a step)")  # fmt: skip
@@ -149,6 +185,10 @@ def main() -> int:
     extra, per_eval = row["beside_extra_ms_per_step"], row["beside_s_per_eval"]
     print(f"  with eval rows    {row['beside_ms_per_step']:.2f} ms a step "
           f"(+{extra:.3f} ms: {per_eval:.3f} s an eval)")  # fmt: skip
+    print(f"  beside's episodes against the program's: returns equal "
+          f"{row['beside_returns_equal']}, lengths equal {row['beside_lengths_equal']}, max |diff| "
+          f"{row['beside_return_max_abs_diff']:.3g} (means {row['eval_return_mean']:.2f}, "
+          f"{row['beside_return_mean']:.2f})")  # fmt: skip
     return 0
 
 
