@@ -28,6 +28,7 @@ is a paragraph of BENCHMARKS.md, kept so that paragraph can be rerun:
 - `probes.sac_match`: our SAC mode against Brax's SAC at the very same settings.
 
 Helpers (not scripts): `_trainer` runs `run.py` processes and reads their metrics back;
+`_timing` times a jitted function (its first call, the median of later ones);
 `_brax_compat` patches JAX for Brax 0.14.2 (import it before a Brax trainer runs).
 
 Device plumbing, `bench/device/` (shell, run from the repository root): `fetch_wheels.sh` and

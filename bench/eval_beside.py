@@ -34,20 +34,7 @@ import sys
 import time
 from pathlib import Path
 
-
-def best_of(fn, args, repeats: int) -> tuple[float, float]:
-    """(first call's seconds, compile included; the median of `repeats` calls after it)."""
-    import jax
-
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return first, sorted(times)[len(times) // 2]
+from bench._timing import median_s
 
 
 def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
@@ -55,6 +42,7 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
     import jax.numpy as jnp
 
     from fpdrl_mjx import cli
+    from fpdrl_mjx.evaluate import first_episode
     from fpdrl_mjx.setup import INIT_COMPILER_OPTIONS, eval_key, make_eval_fn, setup
 
     s = setup(*cli.parse(run_flags))
@@ -72,15 +60,15 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
     train_envs = jax.jit(lambda k: env.reset(k, n))(jax.random.PRNGKey(1))
     eval_envs = jax.jit(lambda k: env.reset(k, slots * e))(jax.random.PRNGKey(2))
 
-    def join(a, b):  # a's rows, then b's; the env's one constant key stays a's
-        rows = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a.replace(key=None),
-                            b.replace(key=None))  # fmt: skip
-        return rows.replace(key=a.key)
-
-    def split(both):
-        rows = both.replace(key=None)
-        head, tail = (jax.tree.map(lambda x: x[:n], rows), jax.tree.map(lambda x: x[n:], rows))
-        return head.replace(key=both.key), tail.replace(key=both.key)
+    def step_beside(es, ev, eval_acts, k):
+        """One env step of the training rows (their policy's samples) and eval rows (`eval_acts`)
+        at once: the states joined, stepped, split; the env's one constant key stays es's."""
+        rows = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), es.replace(key=None),
+                            ev.replace(key=None))  # fmt: skip
+        actions = jnp.concatenate([pr.policy_sample(params, ns, es.obs, k), eval_acts])
+        both = env.step(rows.replace(key=es.key), actions).replace(key=None)
+        head, tail = jax.tree.map(lambda x: x[:n], both), jax.tree.map(lambda x: x[n:], both)
+        return head.replace(key=es.key), tail.replace(key=es.key)
 
     def eval_actions(obs):
         per_slot = obs.reshape(slots, e, -1)
@@ -98,30 +86,21 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
     def beside(envs, evs, key):
         def body(carry, k):
             es, ev = carry
-            actions = jnp.concatenate(
-                [pr.policy_sample(params, ns, es.obs, k), eval_actions(ev.obs)]
-            )
-            return split(env.step(join(es, ev), actions)), None
+            return step_beside(es, ev, eval_actions(ev.obs), k), None
 
         return jax.lax.scan(body, (envs, evs), jax.random.split(key, steps))[0]
 
     @jax.jit
     def episode_beside(envs, key):
-        """An eval's episodes stepped beside training: its reset and its record-keeping are
-        `evaluate.make_evaluate`'s, one slot's rows, the live actor (the program's policy)."""
+        """An eval's episodes stepped beside training: its reset and its record-keeping
+        (`evaluate.first_episode`) are the eval program's, one slot's rows, the live actor."""
         evs = env.reset(jax.random.split(key)[0], e)
         zeros = jnp.zeros((e,), jnp.float32)
 
         def body(carry, k):
-            es, ev, finished, ret, length = carry
-            actions = jnp.concatenate(
-                [pr.policy_sample(params, ns, es.obs, k), pr.policy_mode(params, ns, ev.obs)]
-            )
-            es, ev = split(env.step(join(es, ev), actions))
-            done = (ev.terminated | ev.truncated | ev.nan) & ~finished
-            ret = jnp.where(done, ev.done_return, ret)
-            length = jnp.where(done, ev.done_length.astype(jnp.float32), length)
-            return (es, ev, finished | done, ret, length), None
+            es, ev, *record = carry
+            es, ev = step_beside(es, ev, pr.policy_mode(params, ns, ev.obs), k)
+            return (es, ev, *first_episode(ev, *record)), None
 
         carry = (envs, evs, jnp.zeros((e,), bool), zeros, zeros)
         keys = jax.random.split(jax.random.PRNGKey(4), env.episode_length)
@@ -129,14 +108,14 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
 
     eval_fn, eval_args = make_eval_fn(s), (params, ns, eval_key(cfg, 0))
     key = jax.random.PRNGKey(3)
-    eval_first, eval_s = best_of(eval_fn, eval_args, repeats)
+    eval_first, eval_s = median_s(eval_fn, *eval_args, reps=repeats)
     # The eval program as init is compiled (no GPU autotuning): its compile and its speed.
     t = time.perf_counter()
     untuned = eval_fn.lower(*eval_args).compile(compiler_options=INIT_COMPILER_OPTIONS)
     untuned_compile_s = time.perf_counter() - t
-    untuned_s = best_of(untuned, eval_args, repeats)[1]
-    train_first, train_s = best_of(train_only, (train_envs, key), repeats)
-    beside_first, beside_s = best_of(beside, (train_envs, eval_envs, key), repeats)
+    untuned_s = median_s(untuned, *eval_args, reps=repeats)[1]
+    train_first, train_s = median_s(train_only, train_envs, key, reps=repeats)
+    beside_first, beside_s = median_s(beside, train_envs, eval_envs, key, reps=repeats)
     extra_ms = 1000 * (beside_s - train_s) / steps
     # Do the eval's envs stepped beside training return what the program does? (the same
     # reset key and policy; the batch's size may change XLA's kernels, so floats may part)

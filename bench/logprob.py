@@ -13,25 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import jax
 import jax.numpy as jnp
 
+from bench._timing import median_s
 from fpdrl_mjx.networks import make_critic, make_flow_actor
-
-
-def _median_s(fn, *args, reps: int) -> tuple[float, float]:
-    """(compile + first call s, median s per call) of a jitted fn, synced on its outputs."""
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return first, sorted(times)[len(times) // 2]
 
 
 def measure(d: int, obs_dim: int, trace: str, dtype: str, a: argparse.Namespace) -> dict:
@@ -57,8 +44,8 @@ def measure(d: int, obs_dim: int, trace: str, dtype: str, a: argparse.Namespace)
 
     fwd = jax.jit(lambda p: actor.sample(p, obs, key))
     grad = jax.jit(jax.grad(loss))
-    c_fwd, s_fwd = _median_s(fwd, params, reps=a.reps)
-    c_grad, s_grad = _median_s(grad, params, reps=a.reps)
+    c_fwd, s_fwd = median_s(fwd, params, reps=a.reps)
+    c_grad, s_grad = median_s(grad, params, reps=a.reps)
     return {
         "action_dim": d, "trace": trace, "dtype": dtype, "batch": a.batch_size,
         "sample_ms": 1e3 * s_fwd, "actor_grad_ms": 1e3 * s_grad,

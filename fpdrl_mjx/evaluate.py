@@ -31,19 +31,26 @@ def make_evaluate(
         carry0 = (state, jnp.zeros((num_episodes,), bool), zeros, zeros)
 
         def step(carry, k):
-            state, finished, ret, length = carry
-            action = policy(actor_params, ns, state.obs, k)
-            state = env.step(state, action)
-            done = (state.terminated | state.truncated | state.nan) & ~finished
-            ret = jnp.where(done, state.done_return, ret)
-            length = jnp.where(done, state.done_length.astype(jnp.float32), length)
-            return (state, finished | done, ret, length), None
+            state, *record = carry
+            state = env.step(state, policy(actor_params, ns, state.obs, k))
+            return (state, *first_episode(state, *record)), None
 
         keys = jax.random.split(k_act, env.episode_length)
         (_, _, ret, length), _ = jax.lax.scan(step, carry0, keys)
         return ret, length
 
     return jax.jit(run)
+
+
+def first_episode(
+    state: Any, finished: jax.Array, ret: jax.Array, length: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(finished, return, length) of each env's first episode, after the step that gave `state`:
+    an episode that ends now is recorded, the later ones are not."""
+    done = (state.terminated | state.truncated | state.nan) & ~finished
+    ret = jnp.where(done, state.done_return, ret)
+    length = jnp.where(done, state.done_length.astype(jnp.float32), length)
+    return finished | done, ret, length
 
 
 def summarize_returns(returns: np.ndarray, lengths: np.ndarray) -> dict[str, float]:

@@ -136,6 +136,9 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     traced_logp = s.programs.actor.has_density and not s.programs.actor.exact_log_prob
     evals = EvalQueue(cfg, eval_fn)
 
+    def shown_of(records: list[dict[str, Any]]) -> dict[str, Any]:  # the members' mean
+        return records[0] if len(records) == 1 else mean_of(records)
+
     def log(records: list[dict[str, Any]]) -> None:
         nonlocal gap_noted
         for record in records:
@@ -145,7 +148,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
         evs = evals.last_eval
         if evs is not None:
             result.last_eval = evs[0] if len(evs) == 1 else mean_of(evs)
-        shown = records[0] if len(records) == 1 else mean_of(records)
+        shown = shown_of(records)
         # The chunk's own numbers went to the console at its end; an eval may come later.
         info = progress_info(cfg, shown, records)
         progress.note({k: info[k] for k in EVAL_PROGRESS_KEYS if k in info})
@@ -187,8 +190,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                     )
                     held_noted = True
                 # Training's numbers at once, whether or not the chunk's records wait for an eval.
-                shown = records[0] if len(records) == 1 else mean_of(records)
-                progress.update(env_steps, progress_info(cfg, shown, records))
+                progress.update(env_steps, progress_info(cfg, shown_of(records), records))
                 if save:
                     ckpt.save(env_steps, state, config=cfg.to_dict())
                 if stopping or (last and not schedule.finished(iters_done)):
