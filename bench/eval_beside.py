@@ -19,7 +19,8 @@ and prints what an eval costs each way: the program's seconds, against the extra
 beside training (its reset key, the program's policy) return what the program does. Also the
 eval program compiled as init is, without XLA's GPU autotuning (beside training, its autotuned
 compile took 82 s on an H100, 3-4x its time on an idle card): its compile seconds and its
-speed. Run, not asserted; on the GPU:
+speed. Each piece is printed and written to `--out` as it is measured, the question first.
+Run, not asserted; on the GPU:
 
     python -m bench.eval_beside --out $OUT/eval_beside.json -- --env ant
     python -m bench.eval_beside --steps 20 -- --env inverted_pendulum --preset smoke   # CPU
@@ -32,12 +33,14 @@ import json
 import math
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from bench._timing import median_s
 
 
-def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
+def measure(run_flags: list[str], steps: int, repeats: int) -> Iterator[dict]:
+    """The row's pieces, each as soon as it is measured."""
     import jax
     import jax.numpy as jnp
 
@@ -108,37 +111,55 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> dict:
 
     eval_fn, eval_args = make_eval_fn(s), (params, ns, eval_key(cfg, 0))
     key = jax.random.PRNGKey(3)
-    eval_first, eval_s = median_s(eval_fn, *eval_args, reps=repeats)
-    # The eval program as init is compiled (no GPU autotuning): its compile and its speed.
-    t = time.perf_counter()
-    untuned = eval_fn.lower(*eval_args).compile(compiler_options=INIT_COMPILER_OPTIONS)
-    untuned_compile_s = time.perf_counter() - t
-    untuned_s = median_s(untuned, *eval_args, reps=repeats)[1]
+    yield {
+        "env": cfg.env, "num_envs": n, "eval_episodes": e, "episode_length": length,
+        "slots": slots, "iters_between_evals": iters_between, "steps": steps,
+        "device": jax.devices()[0].device_kind,
+    }  # fmt: skip
+    # The question first (each piece compiles its own program: ~20-60 s each on a GPU).
     train_first, train_s = median_s(train_only, train_envs, key, reps=repeats)
     beside_first, beside_s = median_s(beside, train_envs, eval_envs, key, reps=repeats)
     extra_ms = 1000 * (beside_s - train_s) / steps
+    yield {
+        "train_ms_per_step": 1000 * train_s / steps, "train_compile_plus_first_s": train_first,
+        "beside_ms_per_step": 1000 * beside_s / steps, "beside_compile_plus_first_s": beside_first,
+        "beside_extra_ms_per_step": extra_ms, "beside_s_per_eval": extra_ms * iters_between / 1000,
+    }  # fmt: skip
+    eval_first, eval_s = median_s(eval_fn, *eval_args, reps=repeats)
+    yield {"eval_program_s": eval_s, "eval_compile_plus_first_s": eval_first,
+           "eval_ms_per_step": 1000 * eval_s / length}  # fmt: skip
     # Do the eval's envs stepped beside training return what the program does? (the same
     # reset key and policy; the batch's size may change XLA's kernels, so floats may part)
     returns, lengths = jax.device_get(eval_fn(*eval_args))
     b_returns, b_lengths = jax.device_get(episode_beside(train_envs, eval_args[2]))
-    same = {
+    yield {
         "beside_returns_equal": bool((returns == b_returns).all()),
         "beside_lengths_equal": bool((lengths == b_lengths).all()),
         "beside_return_max_abs_diff": float(abs(returns - b_returns).max()),
         "eval_return_mean": float(returns.mean()), "beside_return_mean": float(b_returns.mean()),
     }  # fmt: skip
-    return {
-        "env": cfg.env, "num_envs": n, "eval_episodes": e, "episode_length": length,
-        "slots": slots, "iters_between_evals": iters_between, "steps": steps,
-        "device": jax.devices()[0].device_kind,
-        "eval_program_s": eval_s, "eval_compile_plus_first_s": eval_first,
-        "eval_ms_per_step": 1000 * eval_s / length,
-        "eval_untuned_compile_s": untuned_compile_s, "eval_untuned_s": untuned_s,
-        "train_ms_per_step": 1000 * train_s / steps, "train_compile_plus_first_s": train_first,
-        "beside_ms_per_step": 1000 * beside_s / steps, "beside_compile_plus_first_s": beside_first,
-        "beside_extra_ms_per_step": extra_ms,
-        "beside_s_per_eval": extra_ms * iters_between / 1000, **same,
-    }  # fmt: skip
+    # The eval program as init is compiled (no GPU autotuning): its compile and its speed.
+    t = time.perf_counter()
+    untuned = eval_fn.lower(*eval_args).compile(compiler_options=INIT_COMPILER_OPTIONS)
+    untuned_compile_s = time.perf_counter() - t
+    untuned_s = median_s(untuned, *eval_args, reps=repeats)[1]
+    yield {"eval_untuned_compile_s": untuned_compile_s, "eval_untuned_s": untuned_s}
+
+
+LINES = (  # (the key its piece brings, the line): printed once its piece has been measured
+    ("num_envs", "{env} on {device}: {num_envs} envs, an eval of {eval_episodes} episodes "
+     "every {iters_between_evals} vectorised steps ({slots} slots beside)"),
+    ("beside_ms_per_step", "  training envs     {train_ms_per_step:.2f} ms a step\n"
+     "  with eval rows    {beside_ms_per_step:.2f} ms a step (+{beside_extra_ms_per_step:.3f} ms: "
+     "{beside_s_per_eval:.3f} s an eval)"),
+    ("eval_program_s", "  eval program      {eval_program_s:.3f} s an eval "
+     "({eval_ms_per_step:.2f} ms a step)"),
+    ("beside_returns_equal", "  beside's episodes against the program's: returns equal "
+     "{beside_returns_equal}, lengths equal {beside_lengths_equal}, max |diff| "
+     "{beside_return_max_abs_diff:.3g} (means {eval_return_mean:.2f}, {beside_return_mean:.2f})"),
+    ("eval_untuned_s", "  the same, untuned {eval_untuned_s:.3f} s an eval "
+     "(compiled in {eval_untuned_compile_s:.1f} s)"),
+)  # fmt: skip
 
 
 def main() -> int:
@@ -151,23 +172,13 @@ def main() -> int:
     a = p.parse_args(argv[:split])
     if a.steps < 1 or a.repeats < 1:
         p.error("--steps and --repeats must be at least 1")
-    row = measure(argv[split + 1 :] or ["--env", "ant"], a.steps, a.repeats)
-    a.out.write_text(json.dumps(row, indent=1))
-    print(f"\n{row['env']} on {row['device']}: {row['num_envs']} envs, an eval of "
-          f"{row['eval_episodes']} episodes every {row['iters_between_evals']} vectorised steps "
-          f"({row['slots']} slots beside)")  # fmt: skip
-    print(f"  eval program      {row['eval_program_s']:.3f} s an eval "
-          f"({row['eval_ms_per_step']:.2f} ms a step)")  # fmt: skip
-    print(f"  the same, untuned {row['eval_untuned_s']:.3f} s an eval "
-          f"(compiled in {row['eval_untuned_compile_s']:.1f} s)")  # fmt: skip
-    print(f"  training envs     {row['train_ms_per_step']:.2f} ms a step")
-    extra, per_eval = row["beside_extra_ms_per_step"], row["beside_s_per_eval"]
-    print(f"  with eval rows    {row['beside_ms_per_step']:.2f} ms a step "
-          f"(+{extra:.3f} ms: {per_eval:.3f} s an eval)")  # fmt: skip
-    print(f"  beside's episodes against the program's: returns equal "
-          f"{row['beside_returns_equal']}, lengths equal {row['beside_lengths_equal']}, max |diff| "
-          f"{row['beside_return_max_abs_diff']:.3g} (means {row['eval_return_mean']:.2f}, "
-          f"{row['beside_return_mean']:.2f})")  # fmt: skip
+    row: dict = {}
+    for piece in measure(argv[split + 1 :] or ["--env", "ant"], a.steps, a.repeats):
+        row |= piece  # written as it comes, so a call cut short keeps what was measured
+        a.out.write_text(json.dumps(row, indent=1))
+        for key, line in LINES:
+            if key in piece:
+                print(line.format(**row), flush=True)
     return 0
 
 
