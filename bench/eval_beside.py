@@ -2,11 +2,12 @@
 
 A run's eval (`evaluate.py`) steps E envs for the episode length in a program of its own, the
 chunks waiting meanwhile; on a GPU a physics step at E envs is mostly launch latency, so an
-eval of 128 episodes costs about what 1,000 training env steps do. Evaluating beside training
-would step the eval envs in the training's own env step instead: the eval rows' states joined to
-the N training envs', N + S x E rows stepped at once, split again; each of S slots acts with the
+eval of 128 episodes costs about what 1,000 training env steps do. `--eval-beside` (`beside.py`)
+steps the eval envs in the training's own env step instead: the eval rows' states joined to the
+N training envs', N + S x E rows stepped at once, split again; each of S slots acts with the
 policy's mode on a frozen copy of the actor (an eval every `eval_every` env steps, one episode
-of `episode_length` steps each: S = ceil(episode_length / iterations between evals)).
+of `episode_length` steps each: S = ceil(episode_length / iterations between evals)). This
+times its step, and checks its eval against the program's.
 
 For the config `run.py` makes of the flags after `--` (the env's preset by default), it times
 
@@ -30,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections.abc import Iterator
@@ -42,10 +42,8 @@ from bench._timing import median_s
 def measure(run_flags: list[str], steps: int, repeats: int) -> Iterator[dict]:
     """The row's pieces, each as soon as it is measured."""
     import jax
-    import jax.numpy as jnp
 
-    from fpdrl_mjx import cli
-    from fpdrl_mjx.evaluate import first_episode
+    from fpdrl_mjx import beside, cli
     from fpdrl_mjx.setup import INIT_COMPILER_OPTIONS, eval_key, make_eval_fn, setup
 
     s = setup(*cli.parse(run_flags))
@@ -58,25 +56,14 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> Iterator[dict]:
     params, ns = state.learner.actor, state.obs_norm
     n, e, length = cfg.num_envs, cfg.eval_episodes, env.episode_length
     iters_between = max(cfg.eval_every // n, 1)
-    slots = math.ceil(length / iters_between)
-    frozen = jax.tree.map(lambda x: jnp.stack([x] * slots), params)  # one copy a slot
+    slots = beside.num_slots(length, iters_between)
     train_envs = jax.jit(lambda k: env.reset(k, n))(jax.random.PRNGKey(1))
-    eval_envs = jax.jit(lambda k: env.reset(k, slots * e))(jax.random.PRNGKey(2))
+    idle = jax.jit(lambda p, m: beside.init(env, slots, e, p, m))(params, ns)
 
-    def step_beside(es, ev, eval_acts, k):
-        """One env step of the training rows (their policy's samples) and eval rows (`eval_acts`)
-        at once: the states joined, stepped, split; the env's one constant key stays es's."""
-        rows = jax.tree.map(lambda x, y: jnp.concatenate([x, y]), es.replace(key=None),
-                            ev.replace(key=None))  # fmt: skip
-        actions = jnp.concatenate([pr.policy_sample(params, ns, es.obs, k), eval_acts])
-        both = env.step(rows.replace(key=es.key), actions).replace(key=None)
-        head, tail = jax.tree.map(lambda x: x[:n], both), jax.tree.map(lambda x: x[n:], both)
-        return head.replace(key=es.key), tail.replace(key=es.key)
-
-    def eval_actions(obs):
-        per_slot = obs.reshape(slots, e, -1)
-        acts = jax.vmap(pr.policy_mode, (0, None, 0))(frozen, ns, per_slot)
-        return acts.reshape(slots * e, -1)
+    def step_beside(es, ev, k):
+        """`--eval-beside`'s step (`beside.step`): the training rows act with the policy's
+        samples, the eval rows with each slot's frozen policy's mode."""
+        return beside.step(env, es, pr.policy_sample(params, ns, es.obs, k), ev, pr.policy_mode)
 
     @jax.jit
     def train_only(envs, key):
@@ -86,28 +73,21 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> Iterator[dict]:
         return jax.lax.scan(body, envs, jax.random.split(key, steps))[0]
 
     @jax.jit
-    def beside(envs, evs, key):
-        def body(carry, k):
-            es, ev = carry
-            return step_beside(es, ev, eval_actions(ev.obs), k), None
-
-        return jax.lax.scan(body, (envs, evs), jax.random.split(key, steps))[0]
+    def joined(envs, ev, key):
+        """Every slot evaluating (started, so all of them act and record)."""
+        for i in range(slots):
+            ev = beside.start(ev, env, i, jax.random.PRNGKey(5 + i), params, ns)
+        body = lambda carry, k: (step_beside(*carry, k), None)
+        return jax.lax.scan(body, (envs, ev), jax.random.split(key, steps))[0]
 
     @jax.jit
-    def episode_beside(envs, key):
-        """An eval's episodes stepped beside training: its reset and its record-keeping
-        (`evaluate.first_episode`) are the eval program's, one slot's rows, the live actor."""
-        evs = env.reset(jax.random.split(key)[0], e)
-        zeros = jnp.zeros((e,), jnp.float32)
-
-        def body(carry, k):
-            es, ev, *record = carry
-            es, ev = step_beside(es, ev, pr.policy_mode(params, ns, ev.obs), k)
-            return (es, ev, *first_episode(ev, *record)), None
-
-        carry = (envs, evs, jnp.zeros((e,), bool), zeros, zeros)
+    def episode_beside(envs, ev, key):
+        """An eval run as `--eval-beside` runs it: started in slot 0 with the eval program's
+        key (`beside.start`), stepped for the episode length beside training, its record."""
+        ev = beside.start(ev, env, 0, key, params, ns)
+        body = lambda carry, k: (step_beside(*carry, k), None)
         keys = jax.random.split(jax.random.PRNGKey(4), env.episode_length)
-        return jax.lax.scan(body, carry, keys)[0][3:]
+        return jax.lax.scan(body, (envs, ev), keys)[0][1]
 
     eval_fn, eval_args = make_eval_fn(s), (params, ns, eval_key(cfg, 0))
     key = jax.random.PRNGKey(3)
@@ -118,7 +98,7 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> Iterator[dict]:
     }  # fmt: skip
     # The question first (each piece compiles its own program: ~20-60 s each on a GPU).
     train_first, train_s = median_s(train_only, train_envs, key, reps=repeats)
-    beside_first, beside_s = median_s(beside, train_envs, eval_envs, key, reps=repeats)
+    beside_first, beside_s = median_s(joined, train_envs, idle, key, reps=repeats)
     extra_ms = 1000 * (beside_s - train_s) / steps
     yield {
         "train_ms_per_step": 1000 * train_s / steps, "train_compile_plus_first_s": train_first,
@@ -131,7 +111,7 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> Iterator[dict]:
     # Do the eval's envs stepped beside training return what the program does? (the same
     # reset key and policy; the batch's size may change XLA's kernels, so floats may part)
     returns, lengths = jax.device_get(eval_fn(*eval_args))
-    b_returns, b_lengths = jax.device_get(episode_beside(train_envs, eval_args[2]))
+    b_returns, b_lengths = beside.results(episode_beside(train_envs, idle, eval_args[2]), 0)
     yield {
         "beside_returns_equal": bool((returns == b_returns).all()),
         "beside_lengths_equal": bool((lengths == b_lengths).all()),

@@ -12,6 +12,7 @@ import numpy as np
 
 from fpdrl_mjx import evaluate, sweep
 from fpdrl_mjx.checkpoint import Checkpointer
+from fpdrl_mjx.compiling import compile_start_eval
 from fpdrl_mjx.config import Config, RunControl
 from fpdrl_mjx.setup import auto_warp_note, chunk_lengths, eval_key, make_eval_fn, setup
 
@@ -35,6 +36,10 @@ def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, fl
             actor, ns = state.learner.actor, state.obs_norm
             make_eval_fn(s).lower(actor, ns, eval_key(s.cfg, 0)).compile()
             out["eval_s"] = time.perf_counter() - t
+        if s.programs.start_eval is not None:
+            t = time.perf_counter()
+            compile_start_eval(s)
+            out["start_eval_s"] = time.perf_counter() - t
         t = time.perf_counter()
         s.compile_init()
         out["init_s"] = time.perf_counter() - t

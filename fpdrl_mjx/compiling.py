@@ -1,8 +1,8 @@
 """Compiling a run's programs. A fresh run compiles train_chunk on a thread from the state's
 shapes and layout while init compiles and runs (init without XLA's GPU autotuning, so only
 train_chunk times kernels on the device), so its wait before the first chunk is the longer of
-the two, not their sum. The eval program compiles on a thread of its own while the first chunks
-run, not beside train_chunk's compile: on a GPU both would autotune their kernels on the one
+the two, not their sum. The eval programs compile on a thread of their own while the first
+chunks run, not beside train_chunk's compile: on a GPU both would autotune their kernels on the one
 device at once, and train_chunk's choices would be timed on a busy GPU. An eval due before that
 compile ends runs once it has, on the policy it was due for (`eval_queue.py`): training does not
 wait for it.
@@ -21,29 +21,24 @@ from typing import Any
 
 import jax
 
-from fpdrl_mjx.setup import Setup, eval_key, make_eval_fn
+from fpdrl_mjx.setup import INIT_COMPILER_OPTIONS, Setup, eval_key, make_eval_fn
 
 
-class EvalProgram:
-    """The run's compiled eval program, compiling on a thread of its own from construction on;
-    the first call waits for it (and says how long it took, and how long it waited)."""
+class BackgroundProgram:
+    """A program compiling on `pool`'s thread from construction on; the first call waits for it
+    (and says how long it took, and how long it waited)."""
 
-    def __init__(self, s: Setup, state: Any, say: Callable[[str], None]) -> None:
-        self._say = say
+    def __init__(
+        self, what: str, compile_fn: Callable[[], Any], say: Callable[[str], None], pool: Any
+    ) -> None:
+        self._what, self._say = what, say
         self._fn: Any = None
-        args = (state.learner.actor, state.obs_norm)
-        specs = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), args
-        )
-        key = eval_key(s.cfg, 0)
 
         def build() -> tuple[Any, float]:
             t = time.perf_counter()
-            return make_eval_fn(s).lower(*specs, key).compile(), time.perf_counter() - t
+            return compile_fn(), time.perf_counter() - t
 
-        say("compiling the evaluation program (on a second thread, while training) ...")
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="compile-eval")
-        self._pending = self._pool.submit(build)
+        self._pending = pool.submit(build)
 
     def ready(self) -> bool:
         """Compiled (or failed: the error comes with the first call)."""
@@ -56,7 +51,7 @@ class EvalProgram:
             t = time.perf_counter()
             self._fn, seconds = self._pending.result()
             self._say(
-                f"compiled the evaluation in {seconds:.1f} s"
+                f"compiled {self._what} in {seconds:.1f} s"
                 + (f" (waited {time.perf_counter() - t:.1f} s for it)" if waited else "")
             )
         return self._fn
@@ -64,9 +59,44 @@ class EvalProgram:
     def __call__(self, *args: Any) -> Any:
         return self.wait()(*args)
 
+
+class EvalPrograms:
+    """The run's eval programs, compiling in series on a thread of their own while training:
+    with --eval-beside first the program that starts an eval in a slot of the state (compiled
+    as init is, without XLA's GPU autotuning: it runs once an eval), then the eval program
+    (`eval`, for the evals that run in a program of their own)."""
+
+    def __init__(self, s: Setup, state: Any, say: Callable[[str], None]) -> None:
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="compile-eval")
+        self.start: BackgroundProgram | None = None
+        if s.programs.start_eval is not None:
+            say("compiling the program that starts an eval beside training (second thread) ...")
+            start = lambda: compile_start_eval(s)
+            self.start = BackgroundProgram("the eval's start", start, say, self._pool)
+        args = (state.learner.actor, state.obs_norm)
+        specs = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), args
+        )
+        key = eval_key(s.cfg, 0)
+        say("compiling the evaluation program (on a second thread, while training) ...")
+        self.eval = BackgroundProgram(
+            "the evaluation",
+            lambda: make_eval_fn(s).lower(*specs, key).compile(),
+            say,
+            self._pool,
+        )
+
     def close(self) -> None:
         """Let a compile still running end before the run does (not mid-way through XLA)."""
         self._pool.shutdown(wait=True)
+
+
+def compile_start_eval(s: Setup) -> Any:
+    """--eval-beside's program that starts an eval in a slot, compiled as init is (without XLA's
+    GPU autotuning: it runs once an eval, beside training's programs)."""
+    slot = jax.ShapeDtypeStruct((), jax.numpy.int32)
+    lowered = s.programs.start_eval.lower(s.programs.abstract_state, slot, eval_key(s.cfg, 0))
+    return lowered.compile(compiler_options=INIT_COMPILER_OPTIONS)
 
 
 def start_fresh(s: Setup, lengths: list[int], say) -> tuple[Any, dict[int, Any], float]:

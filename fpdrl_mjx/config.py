@@ -184,6 +184,10 @@ class Config:
     """Episodes per evaluation, run in parallel on fresh envs (0: never evaluate)."""
     eval_deterministic: bool = True
     """Evaluate the policy's mode (flow from a0 = 0, Gaussian mean) instead of samples."""
+    eval_beside: bool = False
+    """Step the evals' envs in the training's own env steps (one physics batch, each eval on a
+    frozen copy of the policy) instead of in a program of their own while training waits; an
+    eval's record comes once its episodes end. One device, deterministic evals."""
     run_dir: str | None = None
     """Output folder (default runs/<env>-<actor>-<critic>-<seed>-<timestamp>)."""
     checkpoint_every: int = 4_194_304
@@ -215,6 +219,16 @@ class Config:
 
     def num_chunks(self) -> int:
         return math.ceil(self.total_iters() / self.iters_per_chunk())
+
+    def eval_slots(self) -> int:
+        """--eval-beside: the evals the state steps at once (0: evals in their own program)."""
+        if not (self.eval_beside and self.eval_episodes > 0 and self.eval_every > 0):
+            return 0
+        from fpdrl_mjx.beside import num_slots
+
+        chunk = self.iters_per_chunk()
+        between = chunk * max(1, math.ceil(self.eval_every / self.num_envs / chunk))
+        return num_slots(self.episode_length, between)
 
     def num_members(self) -> int:
         """Agents trained at once: sweep variants x seeds."""

@@ -1,7 +1,7 @@
 """A run's chunk records in order, each with its eval where one was due; training does not wait
-for the eval program's compile.
+for the eval program's compile, nor for an eval stepped beside training (`--eval-beside`).
 
-The eval program compiles on a thread while the first chunks run (`compiling.EvalProgram`). An
+The eval program compiles on a thread while the first chunks run (`compiling.EvalPrograms`). An
 eval due before it is ready runs later, on a copy of the policy it was due for and with the key
 of that env step, so it returns what an eval run at once would have; the records from it on
 are held back until it has run, so metrics.jsonl keeps its order (the console shows each chunk's
@@ -9,28 +9,49 @@ training numbers at once, and the eval when it comes). A copy is taken because t
 next chunk consumes (donates) the state. Held evals run at the first chunk end with the program
 ready, and always before a checkpoint and at the run's end (waiting for the compile there), so
 the records on disk reach every saved step.
+
+An eval beside training (`beside.py`) holds its chunk's records likewise until its slot has
+taken the episode length's steps, then reads the slot from the state; where the records must go
+out before that (a checkpoint, a stop, the run's end) the eval program runs the slot's frozen
+policy with the same key instead.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Any
 
 import jax
 
+from fpdrl_mjx import beside
 from fpdrl_mjx.config import Config
-from fpdrl_mjx.setup import run_eval
+from fpdrl_mjx.setup import eval_summaries, run_eval
+
+
+@dataclass(frozen=True)
+class ProgramEval:
+    policy: Any  # (actor params, obs normaliser)
+    key: Any
+
+
+@dataclass(frozen=True)
+class BesideEval:
+    slot: int
+    key: Any
+    done_at: int  # the run's vectorised steps once its episodes have ended
 
 
 class EvalQueue:
-    """`eval_fn`: a `compiling.EvalProgram` (anything with `ready()` and a call)."""
+    """`eval_fn`: a `compiling.BackgroundProgram` (anything with `ready()` and a call)."""
 
     def __init__(self, cfg: Config, eval_fn: Any) -> None:
         self.cfg = cfg
         self.eval_fn = eval_fn
-        self._held: deque[tuple[list[dict[str, Any]], Any]] = deque()
+        self._held: deque[tuple[list[dict[str, Any]], ProgramEval | BesideEval | None]] = deque()
         self.last_eval: list[dict[str, float]] | None = None  # per member, of the newest eval
+        self._waiting = False
 
     def add(self, records: list[dict[str, Any]], state: Any = None, key: Any = None) -> None:
         """A chunk's records, with the eval of its end where `state` and `key` are given."""
@@ -40,25 +61,51 @@ class EvalQueue:
             if self._held or not self.eval_fn.ready():  # runs after the next chunk: a copy
                 shardings = jax.tree.map(lambda x: x.sharding, policy)
                 policy = jax.device_put(policy, shardings, may_alias=False)
-            job = (policy, key)
+            job = ProgramEval(policy, key)
         self._held.append((records, job))
+
+    def add_beside(self, records: list[dict[str, Any]], slot: int, key: Any, done_at: int) -> None:
+        """A chunk's records, with the eval started beside training in `slot` with `key`."""
+        self._held.append((records, BesideEval(slot, key, done_at)))
+
+    def busy_slots(self) -> set[int]:
+        """The slots of the evals beside training not yet read."""
+        return {job.slot for _, job in self._held if isinstance(job, BesideEval)}
 
     @property
     def holding(self) -> bool:
         return bool(self._held)
 
-    def take(self, wait: bool = False, run: bool = True) -> list[list[dict[str, Any]]]:
-        """The records that can go out now, in order, their evals run; with `wait`, all of them
-        (waiting for the eval program where it is still compiling); with `run=False`, all of
-        them without the evals not yet run (a run that failed)."""
+    def waiting_for_program(self) -> bool:
+        """The last `take` left an eval held for the eval program's compile."""
+        return self._waiting
+
+    def take(
+        self, wait: bool = False, run: bool = True, state: Any = None, iters_done: int = 0
+    ) -> list[list[dict[str, Any]]]:
+        """The records that can go out now, in order, their evals run (those beside training
+        read from `state` once `iters_done` reaches their end); with `wait`, all of them
+        (waiting for the eval program where it is still compiling, and running it on the frozen
+        policy of a slot not yet done); with `run=False`, all of them without the evals not yet
+        run (a run that failed)."""
         out = []
+        self._waiting = False
         while self._held:
             records, job = self._held[0]
             if job is not None and run:
-                if not (wait or self.eval_fn.ready()):
-                    break
                 t = time.perf_counter()
-                evs = run_eval(self.cfg, self.eval_fn, *job)
+                if isinstance(job, BesideEval) and iters_done >= job.done_at:
+                    evs = eval_summaries(self.cfg, *beside.results(state.evals, job.slot))
+                else:
+                    if isinstance(job, BesideEval):  # its episodes still stepping
+                        if not wait:
+                            break
+                        job = ProgramEval(beside.frozen_policy(state.evals, job.slot), job.key)
+                    elif not (wait or self.eval_fn.ready()):
+                        self._waiting = True
+                        break
+                    t = time.perf_counter()
+                    evs = run_eval(self.cfg, self.eval_fn, job.policy, job.key)
                 eval_s = time.perf_counter() - t  # paid between chunks, not in a chunk's dt
                 for record, ev in zip(records, evs, strict=True):
                     record.update(ev, eval_time_s=eval_s)

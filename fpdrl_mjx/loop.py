@@ -14,7 +14,8 @@ device then applies the same update, so the parameters stay replicated. (shard_m
 typing is off: MJX's solver is not written for it; tests check the replication instead.)
 
 Several seeds and sweep variants (members): the same programs vmapped over a leading axis of
-the state and of `Hyper` (`sweep.py`).
+the state and of `Hyper` (`sweep.py`). With --eval-beside the state also holds eval envs, stepped
+in each vectorised step beside the training envs (`beside.py`); `start_eval` starts one.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 from jax.sharding import Mesh, PartitionSpec
 
 from envs.base import SEED_AXIS, env_keys
-from fpdrl_mjx import algos, normalizer, parallel, sweep
+from fpdrl_mjx import algos, beside, normalizer, parallel, sweep
 from fpdrl_mjx import buffer as replay
 from fpdrl_mjx.chunk_metrics import density_diagnostics, env_sums, summarize
 from fpdrl_mjx.config import Config
@@ -78,6 +79,7 @@ class Programs:
 
     init: Callable[[jax.Array, Hyper], TrainState]
     train_chunk: Callable[[TrainState, Hyper, int], tuple[TrainState, Metrics]]
+    start_eval: Callable[[TrainState, jax.Array, jax.Array], TrainState] | None  # --eval-beside
     policy_mode: Callable[[Any, NormState, jax.Array], jax.Array]  # deterministic action
     policy_sample: Callable[[Any, NormState, jax.Array, jax.Array], jax.Array]
     actor: Actor
@@ -132,14 +134,18 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
 
     def init(key: jax.Array, h: Hyper) -> TrainState:
         k_actor, k_critic, k_env, k_loop = jax.random.split(key, 4)
+        ls = init_learner(learner, h, k_actor, k_critic, obs_size, act_size)
+        ns = normalizer.init(obs_size)
+        slots = cfg.eval_slots()
         return TrainState(
-            learner=init_learner(learner, h, k_actor, k_critic, obs_size, act_size),
-            obs_norm=normalizer.init(obs_size),
+            learner=ls,
+            obs_norm=ns,
             buffer=replay.init(cfg.num_envs, cfg.buffer_per_env(), obs_size, act_size),
             env=env.reset(k_env, cfg.num_envs),
             key=k_loop,
             env_steps=jnp.zeros((), jnp.int32),
             iteration=jnp.zeros((), jnp.int32),
+            evals=beside.init(env, slots, cfg.eval_episodes, ls.actor, ns) if slots else None,
         )
 
     def updates(ls: Any, buf: replay.Buffer, ns: NormState, h: Hyper, key: jax.Array):
@@ -181,8 +187,12 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
         obs = state.env.obs  # this device's envs
         with jax.named_scope("act"):
             action = act(state, h, k_act)
+        evals = state.evals
         with jax.named_scope("env_step"):
-            env_state = env.step(state.env, action)
+            if evals is None:
+                env_state = env.step(state.env, action)
+            else:  # the eval envs' rows stepped in the same batch
+                env_state, evals = beside.step(env, state.env, action, evals, policy_mode)
         tr = Transition(
             obs=obs,
             action=action,
@@ -210,6 +220,7 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
             key=key,
             env_steps=state.env_steps + cfg.num_envs,
             iteration=state.iteration + 1,
+            evals=evals,
         )
         return new_state, m
 
@@ -248,6 +259,13 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
             check_vma=False,
         )(state, h)
 
+    def start_eval(state: TrainState, slot: jax.Array, key: jax.Array) -> TrainState:
+        """--eval-beside: slot `slot` starts an eval of the state's policy with `key`."""
+        one = lambda st, k: st.replace(
+            evals=beside.start(st.evals, env, slot, k, st.learner.actor, st.obs_norm)
+        )
+        return (jax.vmap(one) if batched else one)(state, key)
+
     # The state's layout is declared on both sides of a chunk, so every chunk gets the layout
     # the program was compiled for (also for leaves XLA could lay out either way, e.g. the
     # zero-size ones of some physics states).
@@ -259,6 +277,14 @@ def build(cfg: Config, env: Any, mesh: Mesh | None = None) -> Programs:
             donate_argnums=0,
             in_shardings=(state_sharding, replicated),
             out_shardings=(state_sharding, replicated),
+        ),
+        start_eval=None
+        if shapes.evals is None
+        else jax.jit(
+            start_eval,
+            donate_argnums=0,
+            in_shardings=(state_sharding, replicated, replicated),
+            out_shardings=state_sharding,
         ),
         policy_mode=jax.jit(policy_mode),
         policy_sample=jax.jit(policy_sample),

@@ -123,9 +123,11 @@ def make_env(cfg: Config) -> Any:
     if cfg.physics == "jax":
         return envs.make(cfg.env, episode_length=cfg.episode_length)
     # Warp sizes its shared contact buffer for the most envs one call steps: a device's share
-    # of the training envs, or the eval envs, times the members vmapped together.
+    # of the training envs (with --eval-beside's eval rows), or the eval envs, times the members
+    # vmapped together.
     per_device = cfg.num_envs // parallel.resolve_num_devices(cfg.num_devices)
-    worlds = max(per_device, cfg.eval_episodes, 1) * cfg.num_members()
+    beside_rows = cfg.eval_slots() * cfg.eval_episodes
+    worlds = max(per_device + beside_rows, cfg.eval_episodes, 1) * cfg.num_members()
     return envs.make(cfg.env, episode_length=cfg.episode_length, physics=cfg.physics, worlds=worlds)
 
 
@@ -181,7 +183,11 @@ def per_member(cfg: Config, tree: dict[str, Any]) -> list[dict[str, Any]]:
 
 def run_eval(cfg: Config, eval_fn: Any, policy: Any, key: jax.Array) -> list[dict[str, float]]:
     """Eval summaries, one per member, of `policy`: (the actor's params, the obs normaliser)."""
-    returns, lengths = jax.device_get(eval_fn(*policy, key))
+    return eval_summaries(cfg, *jax.device_get(eval_fn(*policy, key)))
+
+
+def eval_summaries(cfg: Config, returns: Any, lengths: Any) -> list[dict[str, float]]:
+    """Eval summaries, one per member, of an eval's episodes ([E], or [M, E] per member)."""
     if cfg.num_members() == 1:
         return [evaluate.summarize_returns(returns, lengths)]
     return [evaluate.summarize_returns(r, n) for r, n in zip(returns, lengths, strict=True)]

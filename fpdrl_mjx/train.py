@@ -12,7 +12,7 @@ import numpy as np
 
 from fpdrl_mjx import __version__, parallel, rundir
 from fpdrl_mjx.checkpoint import Checkpointer
-from fpdrl_mjx.compiling import EvalProgram, compile_chunks, start_fresh
+from fpdrl_mjx.compiling import EvalPrograms, compile_chunks, start_fresh
 from fpdrl_mjx.config import Config, ConfigError, RunControl
 from fpdrl_mjx.eval_queue import EvalQueue
 from fpdrl_mjx.metrics import MetricsWriter
@@ -109,8 +109,9 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
         raise
     # The writer opens first: its imports would stall behind the eval program's tracing.
     writer = MetricsWriter(run_dir, resume=resuming, resume_step=start) if primary else None
-    # The eval program compiles while the first chunks run.
-    eval_fn = EvalProgram(s, state, say) if cfg.eval_episodes > 0 else make_eval_fn(s)
+    # The eval programs compile while the first chunks run.
+    eval_programs = EvalPrograms(s, state, say) if cfg.eval_episodes > 0 else None
+    eval_fn = make_eval_fn(s) if eval_programs is None else eval_programs.eval
 
     result = Result(state=None, run_dir=run_dir, compile_s=compile_s)
     schedule = Schedule.starting_at(cfg, start, t0, control.max_minutes)
@@ -135,6 +136,11 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     # Only an estimated log pi (the flow's trace modes) can part from the true one.
     traced_logp = s.programs.actor.has_density and not s.programs.actor.exact_log_prob
     evals = EvalQueue(cfg, eval_fn)
+
+    def free_slot(queue: EvalQueue) -> int | None:
+        """--eval-beside: a slot no eval holds (None: every one busy, or evals in a program)."""
+        free = set(range(cfg.eval_slots())) - queue.busy_slots()
+        return min(free) if free and eval_programs is not None and eval_programs.start else None
 
     def shown_of(records: list[dict[str, Any]]) -> dict[str, Any]:  # the members' mean
         return records[0] if len(records) == 1 else mean_of(records)
@@ -176,14 +182,21 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                     record["compile_s"] = compile_s  # of this process's train_chunk
                 last = schedule.finished(iters_done) or schedule.out_of_time()
                 stopping = stop.signal is not None or chunks_done == stop_after
+                save = schedule.checkpoint_due(env_steps, last or stopping)
+                flush = last or stopping or save  # every record goes out now, its eval run
                 if schedule.eval_due(env_steps, last):
-                    evals.add(records, state, eval_key(cfg, env_steps))
+                    key = eval_key(cfg, env_steps)
+                    slot = None if flush else free_slot(evals)
+                    if slot is None:
+                        evals.add(records, state, key)
+                    else:  # its episodes step with the next chunks
+                        state = eval_programs.start(state, np.int32(slot), key)
+                        evals.add_beside(records, slot, key, iters_done + s.env.episode_length)
                 else:
                     evals.add(records)
-                save = schedule.checkpoint_due(env_steps, last or stopping)
-                for done in evals.take(wait=last or stopping or save):
+                for done in evals.take(flush, state=state, iters_done=iters_done):
                     log(done)
-                if evals.holding and not held_noted:  # only while the eval program compiles
+                if evals.waiting_for_program() and not held_noted:
                     progress.log_line(
                         f"the eval at env step {env_steps} runs once its program has compiled; "
                         "training goes on"
@@ -206,8 +219,8 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
         if writer is not None:
             writer.close()
         ckpt.close()
-        if isinstance(eval_fn, EvalProgram):
-            eval_fn.close()
+        if eval_programs is not None:
+            eval_programs.close()
     if result.interrupted:
         say(f"stopped at env step {env_steps}; resume with: python run.py --restore {run_dir}")
     mem = peak_memory_gb()

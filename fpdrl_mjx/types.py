@@ -71,3 +71,4 @@ class TrainState:
     key: jax.Array
     env_steps: jax.Array  # [] int32 env steps taken (all envs)
     iteration: jax.Array  # [] int32 vectorised env steps taken
+    evals: Any = None  # beside.EvalSlots with --eval-beside: the evals stepped beside training

@@ -24,7 +24,7 @@ FIXED_ON_RESTORE = (
     "episode_length", "buffer_size", "flow_steps", "diffusion_steps", "sacflow_velocity",
     "d_model", "num_layers", "num_heads", "num_quantiles", "critic_hidden", "critic_layer_norm",
     "actor_hidden", "flow_encoder_layers",
-    "normalize_obs", "max_grad_norm",
+    "normalize_obs", "max_grad_norm", "eval_beside",
 )  # fmt: skip
 
 
@@ -151,6 +151,11 @@ def validate(
     need(cfg.log_every > 0, "log_every", "an integer > 0")
     need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")
     need(cfg.eval_episodes >= 0, "eval_episodes", "an integer >= 0")
+    if cfg.eval_beside:
+        need(cfg.eval_episodes > 0 and cfg.eval_every > 0, "eval_beside",
+             "evals to run (--eval-episodes and --eval-every above 0)")  # fmt: skip
+        need(cfg.eval_deterministic, "eval_beside", "deterministic evals (--eval-deterministic)")
+        need(num_devices == 1, "eval_beside", "a run on one device (--num-devices 1)")
     need(run.max_minutes is None or run.max_minutes > 0, "max_minutes", "a number > 0")
     need(cfg.checkpoint_every >= 0, "checkpoint_every", "an integer >= 0")
     need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "an integer >= 1")

@@ -60,6 +60,8 @@ FLAG_ERRORS = {
     "eval-only-without-restore": (["--eval-only"], "--eval-only"),
     "more-devices-than-visible": (["--num-devices", "64"], "--num-devices"),
     "num-devices-0": (["--num-devices", "0"], "--num-devices"),
+    "eval-beside-sampled": (["--eval-beside", "--no-eval-deterministic"], "--eval-beside"),
+    "eval-beside-without-evals": (["--eval-beside", "--eval-episodes", "0"], "--eval-beside"),
     "compile-only-without-a-cache": (
         ["--compile-only", "--compile-cache", "off"],
         "--compile-only",
@@ -113,6 +115,8 @@ def test_num_envs_must_split_over_the_devices():
     validate(tiny(num_envs=8), names, num_devices=4)
     with pytest.raises(ConfigError, match=r"^--batch-size: got 30, .*device count \(4\)"):
         validate(tiny(num_envs=8, batch_size=30), names, num_devices=4)
+    with pytest.raises(ConfigError, match=r"^--eval-beside: got True, .*one device"):
+        validate(tiny(num_envs=8, eval_beside=True), names, num_devices=4)
 
 
 def test_help_lists_presets_and_documents_the_flags(capsys):

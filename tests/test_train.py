@@ -30,7 +30,8 @@ import pytest
 from test_loop import TINY, CountingEnv, Run, tiny
 
 import envs
-from fpdrl_mjx import __version__, cli, commands, compiling, loop, train
+from fpdrl_mjx import __version__, cli, commands, compiling, eval_queue, loop, train
+from fpdrl_mjx import beside as train_beside
 from fpdrl_mjx.checkpoint import TMP_SUFFIX, Checkpointer
 from fpdrl_mjx.config import Config, RunControl, flag
 from fpdrl_mjx.eval_queue import EvalQueue
@@ -177,7 +178,7 @@ def test_an_eval_due_while_its_program_compiles_runs_later_on_that_policy(
     cfg_a, a = run_a
     checks: list[int] = []
     monkeypatch.setattr(
-        compiling.EvalProgram, "ready", lambda self: checks.append(1) or len(checks) > 3
+        compiling.BackgroundProgram, "ready", lambda self: checks.append(1) or len(checks) > 3
     )
     batches: list[list[int]] = []
 
@@ -221,6 +222,52 @@ def test_an_eval_due_while_its_program_compiles_runs_later_on_that_policy(
     evals = {r["env_steps"]: r["eval_return"] for r in a.records if "eval_return" in r}
     assert sorted(evals) == [3 * c, 6 * c]
     assert {r["env_steps"]: r["eval_return"] for r in on_disk if "eval_return" in r} == evals
+
+
+def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
+    run_a, tmp_path, monkeypatch
+):
+    """--eval-beside on the point config for 12 chunks, an eval every 3 (its episode of 50
+    steps takes 4 chunks of 16; 2 slots): the evals due at 3 and 6 chunks are read from their
+    slots (at 7 and 10), the one at 9 cannot end before the run does and runs in the eval program
+    on its slot's frozen policy, the last (12) in the program as always. Training's records are
+    the same run's without the eval rows (run_a, to 6 chunks), and so are its evals."""
+    cfg_a, a = run_a
+    c = CHUNK
+    reads: list[int] = []  # the env steps at which a slot was read, in order
+    programs: list[int] = []
+    results, run_eval = train_beside.results, eval_queue.run_eval
+    queue = {}
+
+    def spy_results(ev, slot):
+        reads.append(queue["steps"])
+        return results(ev, slot)
+
+    def spy_run_eval(*args):
+        programs.append(queue["steps"])
+        return run_eval(*args)
+
+    class Spy(EvalQueue):
+        def take(self, *args, state=None, iters_done=0, **kwargs):
+            queue["steps"] = iters_done * cfg_a.num_envs
+            return super().take(*args, state=state, iters_done=iters_done, **kwargs)
+
+    monkeypatch.setattr(train_beside, "results", spy_results)
+    monkeypatch.setattr(eval_queue, "run_eval", spy_run_eval)
+    monkeypatch.setattr(train, "EvalQueue", Spy)
+    cfg = dataclasses.replace(cfg_a, run_dir=str(tmp_path / "beside"), total_steps=12 * c,
+                              checkpoint_every=0, eval_beside=True)  # fmt: skip
+    assert cfg.eval_slots() == 2
+    b = train.train(cfg, quiet=True)
+    assert reads == [7 * c, 10 * c] and programs == [12 * c, 12 * c]
+    # The same numbers up to rounding: the physics batch is 8 rows, not 4 (XLA:CPU's loops
+    # over them may split and fuse their floats differently).
+    for got, want in zip(without_timing(b.records[:6]), without_timing(a.records), strict=True):
+        assert got.keys() == want.keys()
+        np.testing.assert_allclose([got[k] for k in want], list(want.values()), rtol=1e-5)
+    on_disk = read_metrics(Path(cfg.run_dir) / "metrics.jsonl")
+    assert [r["env_steps"] for r in on_disk] == [c * k for k in range(1, 13)]
+    assert [r["env_steps"] for r in on_disk if "eval_return" in r] == [3 * c, 6 * c, 9 * c, 12 * c]
 
 
 def test_a_failed_runs_held_records_go_out_without_their_evals():
