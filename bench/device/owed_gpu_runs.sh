@@ -84,8 +84,10 @@ case "${1:-1}" in
       # against its preset before them: TAG=before FLAGS="--actor-batch-size 8192
       # --flow-steps 4 --trace auto --actor-log-prob trace --num-layers 2
       # --no-critic-layer-norm"; a user's first run, no compile cache: TAG=cold
-      # FLAGS="--compile-cache off" MINUTES=5.5). An eval every 1M env steps (1.6 s each at 128
-      # episodes on an H100 or H200); the run dir comes back as
+      # FLAGS="--compile-cache off" MINUTES=5.5; and with its evals stepped beside training:
+      # TAG=cold_beside FLAGS="--compile-cache off --eval-beside" MINUTES=5.5). An eval every 1M
+      # env steps (1.6 s each at 128 episodes on an H100 or H200 in its own program); the run
+      # dir comes back as
       # $OUT/goal_<env>_seed<S>[_<TAG>].tgz and its console log (the compile times, the eval
       # program's among them) as the same name's .log: unpack the calls' archives here and join
       # them with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
