@@ -11,9 +11,10 @@ ready, and always before a checkpoint and at the run's end (waiting for the comp
 the records on disk reach every saved step.
 
 An eval beside training (`beside.py`) holds its chunk's records likewise until its slot has
-taken the episode length's steps, then reads the slot from the state; where the records must go
-out before that (a checkpoint, a stop, the run's end) the eval program runs the slot's frozen
-policy with the same key instead.
+taken the episode length's steps, then reads the slot from the state. A periodic checkpoint
+keeps them held: it saves them (`pending`) beside the state, whose slots go on stepping after a
+resume from it. Where the records must go out before that (a stop, the run's end) the eval
+program runs the slot's frozen policy with the same key instead.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import jax
+import numpy as np
 
 from fpdrl_mjx import beside
 from fpdrl_mjx.config import Config
@@ -67,6 +69,35 @@ class EvalQueue:
     def add_beside(self, records: list[dict[str, Any]], slot: int, key: Any, done_at: int) -> None:
         """A chunk's records, with the eval started beside training in `slot` with `key`."""
         self._held.append((records, BesideEval(slot, key, done_at)))
+
+    def holds_only_beside(self) -> bool:
+        """Every eval held is stepping beside training (none waits for the eval program)."""
+        return all(job is None or isinstance(job, BesideEval) for _, job in self._held)
+
+    def pending(self) -> list[dict[str, Any]]:
+        """The held records and their evals beside training, as JSON: what a checkpoint keeps
+        (`holds_only_beside`), so that a resume from it reads those evals from its slots."""
+        out = []
+        for records, job in self._held:
+            entry: dict[str, Any] = {"records": records}
+            if isinstance(job, BesideEval):
+                key = np.asarray(jax.device_get(job.key)).tolist()
+                entry |= {"slot": job.slot, "key": key, "done_at": job.done_at}
+            out.append(entry)
+        return out
+
+    def resume(self, pending: list[dict[str, Any]], written: set[int]) -> None:
+        """A resumed run's held records from its checkpoint's `pending`, but those already in
+        metrics.jsonl (env steps in `written`: released after that checkpoint was saved)."""
+        for entry in pending:
+            records = entry["records"]
+            if records[0]["env_steps"] in written:
+                continue
+            if "slot" in entry:
+                key = jax.numpy.asarray(entry["key"], jax.numpy.uint32)
+                self.add_beside(records, entry["slot"], key, entry["done_at"])
+            else:
+                self._held.append((records, None))
 
     def busy_slots(self) -> set[int]:
         """The slots of the evals beside training not yet read."""

@@ -58,13 +58,23 @@ def read_config(run_dir: Path, *, missing_ok: bool = False) -> dict[str, Any]:
     return config
 
 
-def last_wall_time(run_dir: Path, step: int) -> float:
-    """Wall-clock of a run at `step` by its metrics (0 if none), so a resumed run's clock and
-    its curve against time continue."""
+def _records_to(run_dir: Path, step: int) -> list[dict]:
+    """A run's records in metrics.jsonl up to env step `step` (none without the file)."""
     from fpdrl_mjx.metrics import read_metrics
 
     try:
-        recs = [r for r in read_metrics(run_dir) if r.get("env_steps", 0) <= step]
+        return [r for r in read_metrics(run_dir) if r.get("env_steps", 0) <= step]
     except OSError:
-        return 0.0
+        return []
+
+
+def written_steps(run_dir: Path, step: int) -> set[int]:
+    """The env steps of a run's records in metrics.jsonl up to `step`."""
+    return {int(r["env_steps"]) for r in _records_to(run_dir, step)}
+
+
+def last_wall_time(run_dir: Path, step: int) -> float:
+    """Wall-clock of a run at `step` by its metrics (0 if none), so a resumed run's clock and
+    its curve against time continue."""
+    recs = _records_to(run_dir, step)
     return float(recs[-1].get("wall_time_s") or 0.0) if recs else 0.0

@@ -130,12 +130,16 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     )
     # wall_time_s counts from the start of init/restore + compile (what a user waits for, and
     # how Brax's progress times count); a resumed run continues its clock.
-    wall0 = t0 - (rundir.last_wall_time(run_dir, start) if resuming else 0.0)
+    pending = ckpt.read_metadata(start).get("pending_evals", []) if resuming else []
+    written = rundir.written_steps(run_dir, start) if resuming else set()
+    held_wall = [r["wall_time_s"] for p in pending for r in p["records"]]
+    wall0 = t0 - (max([rundir.last_wall_time(run_dir, start), *held_wall]) if resuming else 0.0)
     iters_done = start // cfg.num_envs
     env_steps, chunks_done, gap_noted, held_noted = start, 0, False, False
     # Only an estimated log pi (the flow's trace modes) can part from the true one.
     traced_logp = s.programs.actor.has_density and not s.programs.actor.exact_log_prob
     evals = EvalQueue(cfg, eval_fn)
+    evals.resume(pending, written)  # the resumed checkpoint's evals still stepping beside
 
     def free_slot(queue: EvalQueue) -> int | None:
         """--eval-beside: a slot no eval holds (None: every one busy, or evals in a program)."""
@@ -183,10 +187,10 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 last = schedule.finished(iters_done) or schedule.out_of_time()
                 stopping = stop.signal is not None or chunks_done == stop_after
                 save = schedule.checkpoint_due(env_steps, last or stopping)
-                flush = last or stopping or save  # every record goes out now, its eval run
+                ends = last or stopping
                 if schedule.eval_due(env_steps, last):
                     key = eval_key(cfg, env_steps)
-                    slot = None if flush else free_slot(evals)
+                    slot = None if ends else free_slot(evals)
                     if slot is None:
                         evals.add(records, state, key)
                     else:  # its episodes step with the next chunks
@@ -194,6 +198,9 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                         evals.add_beside(records, slot, key, iters_done + s.env.episode_length)
                 else:
                     evals.add(records)
+                # Every record goes out now, its eval run, at the end; at a checkpoint too, but
+                # where only evals beside training are held (the checkpoint keeps those).
+                flush = ends or (save and not evals.holds_only_beside())
                 for done in evals.take(flush, state=state, iters_done=iters_done):
                     log(done)
                 if evals.waiting_for_program() and not held_noted:
@@ -205,7 +212,8 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 # Training's numbers at once, whether or not the chunk's records wait for an eval.
                 progress.update(env_steps, progress_info(cfg, shown_of(records), records))
                 if save:
-                    ckpt.save(env_steps, state, config=cfg.to_dict())
+                    held = {"pending_evals": evals.pending()}
+                    ckpt.save(env_steps, state, config=cfg.to_dict(), metadata=held)
                 if stopping or (last and not schedule.finished(iters_done)):
                     result.interrupted = True
                     break

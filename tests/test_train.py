@@ -227,11 +227,14 @@ def test_an_eval_due_while_its_program_compiles_runs_later_on_that_policy(
 def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     run_a, tmp_path, monkeypatch
 ):
-    """--eval-beside on the point config for 12 chunks, an eval every 3 (its episode of 50
-    steps takes 4 chunks of 16; 2 slots): the evals due at 3 and 6 chunks are read from their
-    slots (at 7 and 10), the one at 9 cannot end before the run does and runs in the eval program
-    on its slot's frozen policy, the last (12) in the program as always. Training's records are
-    the same run's without the eval rows (run_a, to 6 chunks), and so are its evals."""
+    """--eval-beside on the point config for 12 chunks, an eval and a checkpoint every 3 (an
+    episode of 50 steps takes 4 chunks of 16; 2 slots): the evals due at 3 and 6 chunks are read
+    from their slots (at 7 and 10), the checkpoints keeping them in flight; the one at 9 cannot
+    end before the run does and runs in the eval program on its slot's frozen policy, the last
+    (12) in the program as always. Training's records are the same run's without the eval rows
+    (run_a, to 6 chunks), and so are its evals. A crash after the checkpoint at 6 chunks (on
+    disk: the records to 2 chunks, the rest held for the eval due at 3) resumes from it into the
+    same run: the held records come from the checkpoint, the two evals from the restored slots."""
     cfg_a, a = run_a
     c = CHUNK
     reads: list[int] = []  # the env steps at which a slot was read, in order
@@ -255,9 +258,9 @@ def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     monkeypatch.setattr(train_beside, "results", spy_results)
     monkeypatch.setattr(eval_queue, "run_eval", spy_run_eval)
     monkeypatch.setattr(train, "EvalQueue", Spy)
-    cfg = dataclasses.replace(cfg_a, run_dir=str(tmp_path / "beside"), total_steps=12 * c,
-                              checkpoint_every=0, eval_beside=True)  # fmt: skip
-    assert cfg.eval_slots() == 2
+    run_dir = tmp_path / "beside"
+    cfg = dataclasses.replace(cfg_a, run_dir=str(run_dir), total_steps=12 * c, eval_beside=True)
+    assert cfg.eval_slots() == 2 and cfg.checkpoint_every == 3 * c
     b = train.train(cfg, quiet=True)
     assert reads == [7 * c, 10 * c] and programs == [12 * c, 12 * c]
     # The same numbers up to rounding: the physics batch is 8 rows, not 4 (XLA:CPU's loops
@@ -265,9 +268,22 @@ def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     for got, want in zip(without_timing(b.records[:6]), without_timing(a.records), strict=True):
         assert got.keys() == want.keys()
         np.testing.assert_allclose([got[k] for k in want], list(want.values()), rtol=1e-5)
-    on_disk = read_metrics(Path(cfg.run_dir) / "metrics.jsonl")
+    on_disk = read_metrics(run_dir / "metrics.jsonl")
     assert [r["env_steps"] for r in on_disk] == [c * k for k in range(1, 13)]
     assert [r["env_steps"] for r in on_disk if "eval_return" in r] == [3 * c, 6 * c, 9 * c, 12 * c]
+
+    crashed = tmp_path / "crashed"
+    shutil.copytree(run_dir, crashed)
+    for step in (9 * c, 12 * c):
+        shutil.rmtree(crashed / "checkpoints" / str(step))
+    lines = (crashed / "metrics.jsonl").read_text().splitlines(keepends=True)
+    (crashed / "metrics.jsonl").write_text("".join(lines[:2]))
+    reads.clear(), programs.clear()
+    cfg_crashed = dataclasses.replace(cfg, run_dir=str(crashed))
+    rest = train.train(cfg_crashed, RunControl(restore=str(crashed)), quiet=True)
+    assert reads == [7 * c, 10 * c] and programs == [12 * c, 12 * c]
+    assert_trees_equal(rest.state, b.state)
+    assert without_timing(read_metrics(crashed)) == without_timing(on_disk)
 
 
 def test_a_failed_runs_held_records_go_out_without_their_evals():
