@@ -2,10 +2,10 @@
 shapes and layout while init compiles and runs (init without XLA's GPU autotuning, so only
 train_chunk times kernels on the device), so its wait before the first chunk is the longer of
 the two, not their sum. The eval programs compile on a thread of their own while the first
-chunks run, not beside train_chunk's compile: on a GPU both would autotune their kernels on the one
-device at once, and train_chunk's choices would be timed on a busy GPU. An eval due before that
-compile ends runs once it has, on the policy it was due for (`eval_queue.py`): training does not
-wait for it.
+chunks run, not beside train_chunk's compile: on a GPU both would autotune their kernels on the
+one device at once, and train_chunk's choices would be timed on a busy GPU. An eval due before
+that compile ends runs once it has, on the policy it was due for (`eval_queue.py`): training
+does not wait for it.
 
 XLA compiles without holding Python's GIL, and a chunk's wait for the device releases it, so the
 compiles overlap the work. The eval program is lowered from the shapes and layouts of the

@@ -135,7 +135,6 @@ class EvalQueue:
                     elif not (wait or self.eval_fn.ready()):
                         self._waiting = True
                         break
-                    t = time.perf_counter()
                     evs = run_eval(self.cfg, self.eval_fn, job.policy, job.key)
                 eval_s = time.perf_counter() - t  # paid between chunks, not in a chunk's dt
                 for record, ev in zip(records, evs, strict=True):
