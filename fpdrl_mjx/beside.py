@@ -13,9 +13,11 @@ program's are, and a frozen copy of the actor and normaliser); every vectorised 
 on each slot's rows with its frozen policy's mode and records each row's first episode
 (`evaluate.first_episode`) until the slot has taken the episode length's steps. So an eval
 beside training returns what the eval program does for that policy and key, up to the floats a
-larger physics batch may round differently. The host reads a slot once it is done
-(`results`); an eval that cannot finish beside (no free slot, the run's last, a checkpoint or
-a stop before it ends) runs in the eval program on the same frozen policy.
+larger physics batch may round differently. The host reads a slot once every row has ended its
+first episode or the slot has taken the episode length's steps (`finished`, `results`); a
+checkpoint keeps the slots in flight (`eval_queue.py`); an eval that cannot finish beside (no
+free slot, the run's last, a stop before it ends) runs in the eval program on the same frozen
+policy.
 """
 
 from __future__ import annotations
@@ -125,6 +127,14 @@ def step(
         finished=jnp.where(rows, finished, ev.finished),
         ret=jnp.where(rows, ret, ev.ret),
         length=jnp.where(rows, length, ev.length),
+    )
+
+
+def finished(ev: EvalSlots, slot: int) -> bool:
+    """Every row of the slot has ended its first episode (its record is complete)."""
+    slots = ev.steps.shape[-1]
+    return bool(
+        jax.device_get(ev.finished.reshape(*ev.finished.shape[:-1], slots, -1)[..., slot, :].all())
     )
 
 

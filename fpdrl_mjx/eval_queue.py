@@ -125,7 +125,9 @@ class EvalQueue:
             records, job = self._held[0]
             if job is not None and run:
                 t = time.perf_counter()
-                if isinstance(job, BesideEval) and iters_done >= job.done_at:
+                if isinstance(job, BesideEval) and (
+                    iters_done >= job.done_at or beside.finished(state.evals, job.slot)
+                ):
                     evs = eval_summaries(self.cfg, *beside.results(state.evals, job.slot))
                 else:
                     if isinstance(job, BesideEval):  # its episodes still stepping

@@ -286,6 +286,30 @@ def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     assert without_timing(read_metrics(crashed)) == without_timing(on_disk)
 
 
+def test_an_eval_beside_training_is_read_once_its_episodes_have_ended():
+    """Before its slot's episode length is up where every row has finished its first episode,
+    not before; its returns and lengths are the slot's rows'."""
+    slots, e = 2, 3
+    rows = lambda *v: jnp.asarray(v, jnp.float32)
+    ev = train_beside.EvalSlots(
+        env=None, actor=None, obs_norm=None, steps=jnp.asarray([7, 50], jnp.int32),
+        finished=jnp.asarray([True, True, False, True, True, True]),
+        ret=rows(1.0, 2.0, 0.0, -4.0, -5.0, -6.0), length=rows(5, 6, 0, 7, 8, 9),
+    )  # fmt: skip
+    assert ev.ret.shape == (slots * e,)
+    q = EvalQueue(tiny(run_dir="unused"), None)
+    q.add_beside([{"env_steps": 64}], 1, jax.random.PRNGKey(0), done_at=500)
+    q.add([{"env_steps": 128}])
+    q.add_beside([{"env_steps": 192}], 0, jax.random.PRNGKey(1), done_at=548)
+    state = types.SimpleNamespace(evals=ev)
+    out = q.take(state=state, iters_done=100)  # slot 1 all finished, slot 0 not
+    assert [recs[0]["env_steps"] for recs in out] == [64, 128] and q.busy_slots() == {0}
+    assert out[0][0]["eval_return"] == -5.0 and out[0][0]["eval_length"] == 8.0
+    assert q.take(state=state, iters_done=547) == []
+    (late,) = q.take(state=state, iters_done=548)  # its episode length is up
+    assert late[0]["eval_return"] == 1.0 and late[0]["eval_episodes"] == 3
+
+
 def test_a_failed_runs_held_records_go_out_without_their_evals():
     class Compiling:
         def ready(self):
