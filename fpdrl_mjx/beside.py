@@ -130,19 +130,19 @@ def step(
     )
 
 
+def _rows_of(ev: EvalSlots, x: jax.Array, slot: int) -> jax.Array:
+    """A per-row array's rows of `slot`: [E], or [M, E] after a leading member axis."""
+    return x.reshape(*x.shape[:-1], ev.steps.shape[-1], -1)[..., slot, :]
+
+
 def finished(ev: EvalSlots, slot: int) -> bool:
     """Every row of the slot has ended its first episode (its record is complete)."""
-    slots = ev.steps.shape[-1]
-    return bool(
-        jax.device_get(ev.finished.reshape(*ev.finished.shape[:-1], slots, -1)[..., slot, :].all())
-    )
+    return bool(jax.device_get(_rows_of(ev, ev.finished, slot).all()))
 
 
 def results(ev: EvalSlots, slot: int) -> tuple[Any, Any]:
     """The slot's episodes' (returns, lengths): [E] each, or [M, E] with several members."""
-    slots = ev.steps.shape[-1]
-    pick = lambda x: x.reshape(*x.shape[:-1], slots, -1)[..., slot, :]
-    return jax.device_get((pick(ev.ret), pick(ev.length)))
+    return jax.device_get((_rows_of(ev, ev.ret, slot), _rows_of(ev, ev.length, slot)))
 
 
 def frozen_policy(ev: EvalSlots, slot: int) -> tuple[Params, NormState]:
