@@ -139,6 +139,9 @@ def run_raw(a: argparse.Namespace) -> dict:
     }  # fmt: skip
 
 
+# The goal runs' evals (bench/device/owed_gpu_runs.sh 23): 128 episodes every 1M env steps.
+GOAL_EVALS = dict(eval_episodes=128, eval_every=1_048_576)
+
 VARIANTS = {
     "raw": run_raw,
     "fpdrl": lambda a: run_ours(a, "flow", "quantile"),
@@ -160,6 +163,16 @@ VARIANTS = {
     # at this script's Brax SAC widths
     "fpdrl_ant_preset": lambda a: run_ours(
         a, "flow", "quantile", **FLOW_AT_SCALE, **CRITIC_AT_SCALE
+    ),
+    # --eval-beside's cost in the loop, at the goal runs' evals (GOAL_EVALS: 2 slots, 256 eval
+    # rows stepped in every vectorised step, active or not), against the same evals in their
+    # own program (paid between chunks, so not in a chunk's time: 1.6 s each on an H100); both
+    # compile their eval programs on a thread beside the first chunks
+    "fpdrl_ant_preset_evals": lambda a: run_ours(
+        a, "flow", "quantile", **FLOW_AT_SCALE, **CRITIC_AT_SCALE, **GOAL_EVALS
+    ),
+    "fpdrl_ant_preset_beside": lambda a: run_ours(
+        a, "flow", "quantile", **FLOW_AT_SCALE, **CRITIC_AT_SCALE, **GOAL_EVALS, eval_beside=True
     ),
     "brax_sac": run_brax_sac,
 }

@@ -361,4 +361,14 @@ PY
         timeout 280 python -m bench.throughput --env ant --num-envs "$n" --variants ${VARIANTS:-raw sac} \
           --chunks 2 --out "$OUT"/scaling_"$n".json 2>&1 | grep -v -iE "warn|warp" | tail -6
       done ;;
+  28) # issue 25: --eval-beside's cost in the loop on ant at 2048 envs, its 256 eval rows (the
+      # goal runs' evals: 2 slots of 128) against the same evals in their own program (chunk
+      # time, so updates/s: the in-program evals are paid between chunks), then the eval's cost
+      # each way and the beside episodes against the program's (bench.eval_beside, which writes
+      # each piece as it comes)
+      timeout 300 python -m bench.throughput --env ant --num-envs 2048 --chunks 4 \
+        --variants fpdrl_ant_preset_evals fpdrl_ant_preset_beside --out "$OUT"/throughput_beside.json \
+        2>&1 | grep -v -iE "warn|warp" | tail -4
+      timeout 280 python -m bench.eval_beside --out "$OUT"/eval_beside.json -- --env ant 2>&1 \
+        | grep -v -iE "warn|warp" | tail -8 ;;
 esac
