@@ -266,6 +266,12 @@ def start_notes(cfg: Config) -> list[str]:
             f"warning: --num-envs {cfg.num_envs} on a CPU is a GPU-sized run (minutes per "
             "chunk); for a CPU smoke run try --preset smoke; for CUDA: pip install -e '.[cuda]'"
         )
+    slots = cfg.eval_slots()
+    if slots:
+        notes.append(
+            f"note: --eval-beside steps {slots} x {cfg.eval_episodes} eval envs beside the "
+            f"{cfg.num_envs} training envs (up to {slots} evals at once)"
+        )
     chunk = cfg.steps_per_chunk()
     for name in ("eval_every", "checkpoint_every"):
         every = getattr(cfg, name)

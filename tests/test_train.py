@@ -381,6 +381,8 @@ def test_start_notes_say_what_only_chunk_ends_can_honour():
     assert len(notes) == 1 and "--eval-every 32 is below one chunk (64 env steps" in notes[0]
     gpu_sized = train.start_notes(dataclasses.replace(pcfg("x"), num_envs=2048))[0]
     assert "GPU-sized run" in gpu_sized and "--preset smoke" in gpu_sized
+    (beside,) = train.start_notes(pcfg("x", eval_beside=True))
+    assert beside.startswith("note: --eval-beside steps 2 x 2 eval envs beside the 4 training")
 
 
 # ------------------------------------------------------------------------------------- eval
