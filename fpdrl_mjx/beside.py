@@ -28,6 +28,7 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from fpdrl_mjx.evaluate import first_episode
 from fpdrl_mjx.types import NormState, Params
@@ -130,19 +131,21 @@ def step(
     )
 
 
-def _rows_of(ev: EvalSlots, x: jax.Array, slot: int) -> jax.Array:
-    """A per-row array's rows of `slot`: [E], or [M, E] after a leading member axis."""
-    return x.reshape(*x.shape[:-1], ev.steps.shape[-1], -1)[..., slot, :]
+def _rows_of(ev: EvalSlots, x: jax.Array, slot: int) -> np.ndarray:
+    """A per-row array's rows of `slot` on the host ([E], or [M, E] after a leading member
+    axis): the whole array fetched (S x E values) and sliced there, no device program."""
+    host = np.asarray(jax.device_get(x))
+    return host.reshape(*host.shape[:-1], ev.steps.shape[-1], -1)[..., slot, :]
 
 
 def finished(ev: EvalSlots, slot: int) -> bool:
     """Every row of the slot has ended its first episode (its record is complete)."""
-    return bool(jax.device_get(_rows_of(ev, ev.finished, slot).all()))
+    return bool(_rows_of(ev, ev.finished, slot).all())
 
 
-def results(ev: EvalSlots, slot: int) -> tuple[Any, Any]:
+def results(ev: EvalSlots, slot: int) -> tuple[np.ndarray, np.ndarray]:
     """The slot's episodes' (returns, lengths): [E] each, or [M, E] with several members."""
-    return jax.device_get((_rows_of(ev, ev.ret, slot), _rows_of(ev, ev.length, slot)))
+    return _rows_of(ev, ev.ret, slot), _rows_of(ev, ev.length, slot)
 
 
 def frozen_policy(ev: EvalSlots, slot: int) -> tuple[Params, NormState]:
