@@ -639,6 +639,33 @@ def test_compile_only_fills_the_cache_and_a_run_of_that_config_loads_it(
     assert out.endswith(f", into {jax_cache}") and programs() == before | filled
 
 
+def test_compile_only_with_eval_beside_compiles_the_program_that_starts_an_eval(
+    tmp_path, private_jax_cache
+):
+    """--eval-beside's fourth program (`start_eval`, compiled as init is) goes into the cache
+    with the others, and a run of that config compiles nothing."""
+    cfg = pcfg(tmp_path / "run", actor="gaussian", critic="mean", eval_beside=True,
+               checkpoint_every=0, total_steps=8 * CHUNK)  # fmt: skip
+    names = ("jit_train_chunk", "jit_run", "jit_init", "jit_start_eval")
+    programs = lambda: {p.name for p in private_jax_cache.iterdir() if p.name.startswith(names)}
+    min_s = jax.config.jax_persistent_cache_min_compile_time_secs
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    try:
+        times = commands.compile_only(cfg)
+        filled = programs()
+        assert set(times) == {"train_chunk_s", "eval_s", "start_eval_s", "init_s"}
+        assert sorted(n.split("-")[0] for n in filled) == sorted(names)
+        r = train.train(cfg, quiet=True)  # the same config: its four programs from the cache
+        assert programs() == filled
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_s)
+    assert [x["env_steps"] for x in r.records if "eval_return" in x] == [
+        3 * CHUNK,
+        6 * CHUNK,
+        8 * CHUNK,
+    ]
+
+
 def test_a_fresh_start_compiles_train_chunk_while_init_runs(tmp_path, monkeypatch):
     """train_chunk compiles on its thread while init runs (init here waits until that compile
     has begun), from the state's shapes and layout: the very program a state from init gives."""
