@@ -55,8 +55,8 @@ def measure(run_flags: list[str], steps: int, repeats: int) -> Iterator[dict]:
     state = s.init_state()
     params, ns = state.learner.actor, state.obs_norm
     n, e, length = cfg.num_envs, cfg.eval_episodes, env.episode_length
-    iters_between = max(cfg.eval_every // n, 1)
-    slots = beside.num_slots(length, iters_between)
+    iters_between = cfg.iters_between_evals()
+    slots = beside.num_slots(length, iters_between)  # the run's with --eval-beside
     train_envs = jax.jit(lambda k: env.reset(k, n))(jax.random.PRNGKey(1))
     idle = jax.jit(lambda p, m: beside.init(env, slots, e, p, m))(params, ns)
 

@@ -131,21 +131,23 @@ def step(
     )
 
 
-def _rows_of(ev: EvalSlots, x: jax.Array, slot: int) -> np.ndarray:
-    """A per-row array's rows of `slot` on the host ([E], or [M, E] after a leading member
-    axis): the whole array fetched (S x E values) and sliced there, no device program."""
-    host = np.asarray(jax.device_get(x))
-    return host.reshape(*host.shape[:-1], ev.steps.shape[-1], -1)[..., slot, :]
+def _rows_of(ev: EvalSlots, slot: int, *xs: jax.Array) -> list[np.ndarray]:
+    """Per-row arrays' rows of `slot` on the host ([E], or [M, E] after a leading member
+    axis): the whole arrays fetched in one transfer (S x E values each) and sliced there, no
+    device program."""
+    slots = ev.steps.shape[-1]
+    return [x.reshape(*x.shape[:-1], slots, -1)[..., slot, :] for x in jax.device_get(xs)]
 
 
 def finished(ev: EvalSlots, slot: int) -> bool:
     """Every row of the slot has ended its first episode (its record is complete)."""
-    return bool(_rows_of(ev, ev.finished, slot).all())
+    return bool(_rows_of(ev, slot, ev.finished)[0].all())
 
 
 def results(ev: EvalSlots, slot: int) -> tuple[np.ndarray, np.ndarray]:
     """The slot's episodes' (returns, lengths): [E] each, or [M, E] with several members."""
-    return _rows_of(ev, ev.ret, slot), _rows_of(ev, ev.length, slot)
+    returns, lengths = _rows_of(ev, slot, ev.ret, ev.length)
+    return returns, lengths
 
 
 def frozen_policy(ev: EvalSlots, slot: int) -> tuple[Params, NormState]:

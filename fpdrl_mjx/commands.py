@@ -12,7 +12,7 @@ import numpy as np
 
 from fpdrl_mjx import evaluate, sweep
 from fpdrl_mjx.checkpoint import Checkpointer
-from fpdrl_mjx.compiling import compile_start_eval
+from fpdrl_mjx.compiling import compile_eval, compile_start_eval
 from fpdrl_mjx.config import Config, RunControl
 from fpdrl_mjx.setup import auto_warp_note, chunk_lengths, eval_key, make_eval_fn, setup
 
@@ -33,8 +33,7 @@ def compile_only(cfg: Config, control: RunControl | None = None) -> dict[str, fl
         out = {"train_chunk_s": time.perf_counter() - t}
         if s.cfg.eval_episodes > 0:
             t = time.perf_counter()
-            actor, ns = state.learner.actor, state.obs_norm
-            make_eval_fn(s).lower(actor, ns, eval_key(s.cfg, 0)).compile()
+            compile_eval(s, state.learner.actor, state.obs_norm)
             out["eval_s"] = time.perf_counter() - t
         if s.programs.start_eval is not None:
             t = time.perf_counter()

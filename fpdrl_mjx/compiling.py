@@ -73,22 +73,22 @@ class EvalPrograms:
             say("compiling the program that starts an eval beside training (second thread) ...")
             start = lambda: compile_start_eval(s)
             self.start = BackgroundProgram("the eval's start", start, say, self._pool)
-        args = (state.learner.actor, state.obs_norm)
         specs = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), args
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding),
+            (state.learner.actor, state.obs_norm),
         )
-        key = eval_key(s.cfg, 0)
         say("compiling the evaluation program (on a second thread, while training) ...")
-        self.eval = BackgroundProgram(
-            "the evaluation",
-            lambda: make_eval_fn(s).lower(*specs, key).compile(),
-            say,
-            self._pool,
-        )
+        compile_this = lambda: compile_eval(s, *specs)
+        self.eval = BackgroundProgram("the evaluation", compile_this, say, self._pool)
 
     def close(self) -> None:
         """Let a compile still running end before the run does (not mid-way through XLA)."""
         self._pool.shutdown(wait=True)
+
+
+def compile_eval(s: Setup, actor: Any, obs_norm: Any) -> Any:
+    """The eval program, compiled for the shapes and layout of (actor, obs_norm)."""
+    return make_eval_fn(s).lower(actor, obs_norm, eval_key(s.cfg, 0)).compile()
 
 
 def compile_start_eval(s: Setup) -> Any:

@@ -220,15 +220,18 @@ class Config:
     def num_chunks(self) -> int:
         return math.ceil(self.total_iters() / self.iters_per_chunk())
 
+    def iters_between_evals(self) -> int:
+        """Vectorised steps from one eval to the next (evals come at chunk ends)."""
+        chunk = self.iters_per_chunk()
+        return chunk * max(1, math.ceil(self.eval_every / self.num_envs / chunk))
+
     def eval_slots(self) -> int:
         """--eval-beside: the evals the state steps at once (0: evals in their own program)."""
         if not (self.eval_beside and self.eval_episodes > 0 and self.eval_every > 0):
             return 0
         from fpdrl_mjx.beside import num_slots
 
-        chunk = self.iters_per_chunk()
-        between = chunk * max(1, math.ceil(self.eval_every / self.num_envs / chunk))
-        return num_slots(self.episode_length, between)
+        return num_slots(self.episode_length, self.iters_between_evals())
 
     def num_members(self) -> int:
         """Agents trained at once: sweep variants x seeds."""

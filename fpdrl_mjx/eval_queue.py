@@ -103,6 +103,11 @@ class EvalQueue:
         """The slots of the evals beside training not yet read."""
         return {job.slot for _, job in self._held if isinstance(job, BesideEval)}
 
+    def free_slot(self) -> int | None:
+        """--eval-beside: a slot no eval holds (None: every one busy, or no slots)."""
+        free = set(range(self.cfg.eval_slots())) - self.busy_slots()
+        return min(free) if free else None
+
     @property
     def holding(self) -> bool:
         return bool(self._held)

@@ -141,11 +141,6 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     evals = EvalQueue(cfg, eval_fn)
     evals.resume(pending, written)  # the resumed checkpoint's evals still stepping beside
 
-    def free_slot(queue: EvalQueue) -> int | None:
-        """--eval-beside: a slot no eval holds (None: every one busy, or evals in a program)."""
-        free = set(range(cfg.eval_slots())) - queue.busy_slots()
-        return min(free) if free and eval_programs is not None and eval_programs.start else None
-
     def shown_of(records: list[dict[str, Any]]) -> dict[str, Any]:  # the members' mean
         return records[0] if len(records) == 1 else mean_of(records)
 
@@ -190,7 +185,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 ends = last or stopping
                 if schedule.eval_due(env_steps, last):
                     key = eval_key(cfg, env_steps)
-                    slot = None if ends else free_slot(evals)
+                    slot = None if ends else evals.free_slot()
                     if slot is None:
                         evals.add(records, state, key)
                     else:  # its episodes step with the next chunks
