@@ -33,6 +33,7 @@ from pathlib import Path
 
 from bench import ROOT
 from bench._trainer import refuse_taken, train
+from fpdrl_mjx.metrics import eval_wall_time
 
 # Brax's training colab's PPO settings by task (those this trainer varies; all: 32
 # minibatches, discount 0.97, lr 3e-4, observations normalised, action repeat 1).
@@ -95,9 +96,10 @@ def run_ours(a: argparse.Namespace) -> list[dict]:
     # past it, the final eval and the plot follow, so allow a margin.
     t = train(a.env, a.out_dir / "ours", "--seed", str(a.seed), "--max-minutes", str(a.minutes),
               *shlex.split(a.ours_flags), timeout=60 * a.minutes + 600)  # fmt: skip
-    # wall_time_s counts from the start of init + compile, like Brax's clock from train() on.
+    # wall_time_s counts from the start of init + compile, like Brax's clock from train() on;
+    # an eval at the time its result was in, as Brax's report after they have run.
     return [
-        {"wall_s": r["wall_time_s"], "env_steps": r["env_steps"], "eval_return": r["eval_return"]}
+        {"wall_s": eval_wall_time(r), "env_steps": r["env_steps"], "eval_return": r["eval_return"]}
         for r in t.records
         if r.get("eval_return") is not None
     ]

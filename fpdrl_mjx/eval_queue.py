@@ -14,13 +14,20 @@ An eval beside training (`beside.py`) holds its chunk's records likewise until i
 taken the episode length's steps, then reads the slot from the state. A periodic checkpoint
 keeps them held: it saves them (`pending`) beside the state, whose slots go on stepping after a
 resume from it. Where the records must go out before that (a stop, the run's end) the eval
-program runs the slot's frozen policy with the same key instead.
+program runs the slot's frozen policy with the same key instead. A slot is read as soon as its
+episodes have ended, so that it is free for the eval due at the same chunk end, whatever
+records are held before it.
+
+Each eval's record carries `eval_wall_time_s`, the run's clock when its result was in (the
+record's `wall_time_s` is its chunk's: the policy's): a curve by wall-clock plots an eval where
+a user could have read it, as Brax's evals report after they have run.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,13 +52,25 @@ class BesideEval:
     done_at: int  # the run's vectorised steps once its episodes have ended
 
 
-class EvalQueue:
-    """`eval_fn`: a `compiling.BackgroundProgram` (anything with `ready()` and a call)."""
+@dataclass(frozen=True)
+class DoneEval:
+    """An eval whose results are in, its records still held behind earlier ones."""
 
-    def __init__(self, cfg: Config, eval_fn: Any) -> None:
+    summaries: list[dict[str, Any]]  # per member, with eval_time_s and eval_wall_time_s
+
+
+Job = ProgramEval | BesideEval | DoneEval | None
+
+
+class EvalQueue:
+    """`eval_fn`: a `compiling.BackgroundProgram` (anything with `ready()` and a call); `clock`:
+    the run's wall-clock (as its records' `wall_time_s`)."""
+
+    def __init__(self, cfg: Config, eval_fn: Any, clock: Callable[[], float] = lambda: 0.0):
         self.cfg = cfg
         self.eval_fn = eval_fn
-        self._held: deque[tuple[list[dict[str, Any]], ProgramEval | BesideEval | None]] = deque()
+        self.clock = clock
+        self._held: deque[tuple[list[dict[str, Any]], Job]] = deque()
         self.last_eval: list[dict[str, float]] | None = None  # per member, of the newest eval
         self._waiting = False
 
@@ -71,8 +90,8 @@ class EvalQueue:
         self._held.append((records, BesideEval(slot, key, done_at)))
 
     def holds_only_beside(self) -> bool:
-        """Every eval held is stepping beside training (none waits for the eval program)."""
-        return all(job is None or isinstance(job, BesideEval) for _, job in self._held)
+        """Every eval held is stepping beside training or done (none waits for the program)."""
+        return all(not isinstance(job, ProgramEval) for _, job in self._held)
 
     def pending(self) -> list[dict[str, Any]]:
         """The held records and their evals beside training, as JSON: what a checkpoint keeps
@@ -80,7 +99,9 @@ class EvalQueue:
         out = []
         for records, job in self._held:
             entry: dict[str, Any] = {"records": records}
-            if isinstance(job, BesideEval):
+            if isinstance(job, DoneEval):  # its results go with its records
+                entry["records"] = [r | ev for r, ev in zip(records, job.summaries, strict=True)]
+            elif isinstance(job, BesideEval):
                 key = np.asarray(jax.device_get(job.key)).tolist()
                 entry |= {"slot": job.slot, "key": key, "done_at": job.done_at}
             out.append(entry)
@@ -116,6 +137,22 @@ class EvalQueue:
         """The last `take` left an eval held for the eval program's compile."""
         return self._waiting
 
+    def read_done(self, state: Any, iters_done: int) -> None:
+        """Reads each eval beside training whose episodes have ended (or whose episode length
+        is up at `iters_done`) from `state`, freeing its slot; its records stay in order."""
+        for i in range(len(self._held)):
+            records, job = self._held[i]
+            if isinstance(job, BesideEval) and (
+                iters_done >= job.done_at or beside.finished(state.evals, job.slot)
+            ):
+                t = time.perf_counter()
+                evs = eval_summaries(self.cfg, *beside.results(state.evals, job.slot))
+                self._held[i] = (records, self._done(evs, t))
+
+    def _done(self, evs: list[dict[str, Any]], started: float) -> DoneEval:
+        at = {"eval_time_s": time.perf_counter() - started, "eval_wall_time_s": self.clock()}
+        return DoneEval([ev | at for ev in evs])  # eval_time_s: paid between chunks
+
     def take(
         self, wait: bool = False, run: bool = True, state: Any = None, iters_done: int = 0
     ) -> list[list[dict[str, Any]]]:
@@ -126,27 +163,24 @@ class EvalQueue:
         run (a run that failed)."""
         out = []
         self._waiting = False
+        if run and state is not None:
+            self.read_done(state, iters_done)
         while self._held:
             records, job = self._held[0]
-            if job is not None and run:
-                t = time.perf_counter()
-                if isinstance(job, BesideEval) and (
-                    iters_done >= job.done_at or beside.finished(state.evals, job.slot)
-                ):
-                    evs = eval_summaries(self.cfg, *beside.results(state.evals, job.slot))
-                else:
-                    if isinstance(job, BesideEval):  # its episodes still stepping
-                        if not wait:
-                            break
-                        job = ProgramEval(beside.frozen_policy(state.evals, job.slot), job.key)
-                    elif not (wait or self.eval_fn.ready()):
-                        self._waiting = True
+            if run and isinstance(job, (ProgramEval, BesideEval)):
+                if isinstance(job, BesideEval):  # its episodes still stepping
+                    if not wait:
                         break
-                    evs = run_eval(self.cfg, self.eval_fn, job.policy, job.key)
-                eval_s = time.perf_counter() - t  # paid between chunks, not in a chunk's dt
-                for record, ev in zip(records, evs, strict=True):
-                    record.update(ev, eval_time_s=eval_s)
-                self.last_eval = evs
+                    job = ProgramEval(beside.frozen_policy(state.evals, job.slot), job.key)
+                elif not (wait or self.eval_fn.ready()):
+                    self._waiting = True
+                    break
+                t = time.perf_counter()
+                job = self._done(run_eval(self.cfg, self.eval_fn, job.policy, job.key), t)
+            if isinstance(job, DoneEval):
+                for record, ev in zip(records, job.summaries, strict=True):
+                    record.update(ev)
+                self.last_eval = job.summaries
             out.append(records)
             self._held.popleft()
         return out

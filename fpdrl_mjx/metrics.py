@@ -78,6 +78,13 @@ def read_metrics(path: Path) -> list[dict[str, Any]]:
     return records
 
 
+def eval_wall_time(record: Mapping[str, Any]) -> Any:
+    """When a record's eval result was in, on the run's clock: `eval_wall_time_s` (an eval can
+    come out chunks after the policy it measured, e.g. beside training), else the record's
+    `wall_time_s` (records written before it was kept)."""
+    return record.get("eval_wall_time_s", record.get("wall_time_s"))
+
+
 def _union_keys(records: Iterable[Mapping[str, Any]]) -> list[str]:
     """Keys in order of first appearance, so CSV columns stay in the order the trainer logs."""
     seen: dict[str, None] = {}

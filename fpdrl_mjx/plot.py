@@ -27,7 +27,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from fpdrl_mjx import rundir, sweep
-from fpdrl_mjx.metrics import METRICS_JSONL, read_metrics
+from fpdrl_mjx.metrics import METRICS_JSONL, eval_wall_time, read_metrics
 from fpdrl_mjx.names import ablated_settings, distinguishing_settings
 
 # Above this many distinct x values a group is resampled onto a uniform grid of this size.
@@ -125,7 +125,7 @@ def load_run(run_dir: Path, label_key: str | None = None, label: str | None = No
         keys = sorted(recs)
         steps = np.array(keys, dtype=float)
         rows = [recs[k] for k in keys]
-        wall_s = np.array([_num(r.get("wall_time_s")) for r in rows], dtype=float)
+        wall_s = np.array([_num(eval_wall_time(r)) for r in rows], dtype=float)
         curves.append(
             Curve(
                 label=f"{label} {variant}" if variant else label,

@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from fpdrl_mjx import sweep
-from fpdrl_mjx.metrics import METRICS_JSONL, read_metrics
+from fpdrl_mjx.metrics import METRICS_JSONL, eval_wall_time, read_metrics
 from fpdrl_mjx.names import ORDER, distinguishing_settings, named, variant_name
 from fpdrl_mjx.rundir import CONFIG_JSON, RunDirError, read_config
 
@@ -100,9 +100,14 @@ def paper_metric(records: Iterable[Mapping[str, Any]]) -> float:
 
 
 def best_by_minutes(records: Iterable[Mapping[str, Any]], minutes: float) -> float:
-    """The highest eval_return among records with wall_time_s <= 60 * minutes (compile
-    included). Raises NoEvalError if no eval was logged by then."""
-    window = _evals(records, lambda r: _number(r, "wall_time_s", math.inf) <= 60.0 * minutes)
+    """The highest eval_return among evals whose result was in by 60 * minutes s of wall-clock
+    (compile included; `metrics.eval_wall_time`). Raises NoEvalError if none was by then."""
+
+    def by(record: Mapping[str, Any]) -> bool:
+        t = _finite(eval_wall_time(record))
+        return t is not None and t <= 60.0 * minutes
+
+    window = _evals(records, by)
     if not window:
         raise NoEvalError(f"no eval_return by {minutes:g} minutes of wall-clock")
     return max(window)

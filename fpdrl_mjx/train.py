@@ -138,7 +138,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     env_steps, chunks_done, gap_noted, held_noted = start, 0, False, False
     # Only an estimated log pi (the flow's trace modes) can part from the true one.
     traced_logp = s.programs.actor.has_density and not s.programs.actor.exact_log_prob
-    evals = EvalQueue(cfg, eval_fn)
+    evals = EvalQueue(cfg, eval_fn, clock=lambda: time.perf_counter() - wall0)
     evals.resume(pending, written)  # the resumed checkpoint's evals still stepping beside
 
     def shown_of(records: list[dict[str, Any]]) -> dict[str, Any]:  # the members' mean
@@ -185,6 +185,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 ends = last or stopping
                 if schedule.eval_due(env_steps, last):
                     key = eval_key(cfg, env_steps)
+                    evals.read_done(state, iters_done)  # a slot just done is free again
                     slot = None if ends else evals.free_slot()
                     if slot is None:
                         evals.add(records, state, key)

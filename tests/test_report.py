@@ -224,6 +224,9 @@ def test_best_by_minutes_counts_only_the_evals_logged_by_then() -> None:
     assert report.best_by_minutes(recs, 3.5) == 40.0
     with pytest.raises(report.NoEvalError, match="by 0.5 minutes"):
         report.best_by_minutes(recs, 0.5)
+    # An eval whose result came out later (beside training) counts from when it was in.
+    recs[2]["eval_wall_time_s"] = 121.0
+    assert report.best_by_minutes(recs, 2) == 3.0
 
 
 def test_cli_at_minutes_one_table_each_and_a_short_run_warned(

@@ -271,6 +271,10 @@ def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     on_disk = read_metrics(run_dir / "metrics.jsonl")
     assert [r["env_steps"] for r in on_disk] == [c * k for k in range(1, 13)]
     assert [r["env_steps"] for r in on_disk if "eval_return" in r] == [3 * c, 6 * c, 9 * c, 12 * c]
+    wall = {r["env_steps"]: r["wall_time_s"] for r in on_disk}
+    known = {r["env_steps"]: r["eval_wall_time_s"] for r in on_disk if "eval_return" in r}
+    assert wall[7 * c] < known[3 * c] < wall[8 * c] and wall[10 * c] < known[6 * c] < wall[11 * c]
+    assert known[9 * c] > wall[12 * c] and known[12 * c] > wall[12 * c]  # the program's, at the end
 
     crashed = tmp_path / "crashed"
     shutil.copytree(run_dir, crashed)
@@ -308,6 +312,41 @@ def test_an_eval_beside_training_is_read_once_its_episodes_have_ended():
     assert q.take(state=state, iters_done=547) == []
     (late,) = q.take(state=state, iters_done=548)  # its episode length is up
     assert late[0]["eval_return"] == 1.0 and late[0]["eval_episodes"] == 3
+
+
+def test_an_eval_beside_training_frees_its_slot_once_read_though_earlier_records_wait():
+    """A slot whose episodes have ended is read at the next chunk end, so the eval due then can
+    take it, while an eval before it in the queue still waits for the eval program's compile;
+    the records go out in order, each eval with the clock when its result was in."""
+
+    class Compiling:
+        ready = lambda self: False  # noqa: E731
+
+    cfg = pcfg("unused", eval_every=2 * CHUNK, eval_beside=True)
+    assert cfg.eval_slots() == 2
+    ev = train_beside.EvalSlots(
+        env=None, actor=None, obs_norm=None, steps=jnp.asarray([50, 50], jnp.int32),
+        finished=jnp.asarray([False] * 4), ret=jnp.arange(4.0), length=jnp.full((4,), 50.0),
+    )  # fmt: skip
+    policy = types.SimpleNamespace(learner=types.SimpleNamespace(actor={}), obs_norm={})
+    now = [7.5]
+    q = EvalQueue(cfg, Compiling(), clock=lambda: now[0])
+    q.add([{"env_steps": 64}], policy, jax.random.PRNGKey(0))  # waits for the program
+    q.add_beside([{"env_steps": 128}], 0, jax.random.PRNGKey(1), done_at=82)
+    q.add_beside([{"env_steps": 256}], 1, jax.random.PRNGKey(2), done_at=114)
+    assert q.free_slot() is None
+    state = types.SimpleNamespace(evals=ev)
+    q.read_done(state, iters_done=96)  # slot 0's episode length is up, slot 1's not
+    assert q.free_slot() == 0 and q.busy_slots() == {1}
+    assert q.take(state=state, iters_done=96) == [] and q.waiting_for_program()
+    now[0] = 9.0
+    pending = q.pending()  # a checkpoint now keeps slot 0's results with its records
+    assert pending[1]["records"][0]["eval_return"] == 0.5 and "slot" not in pending[1]
+    assert pending[1]["records"][0]["eval_wall_time_s"] == 7.5 and pending[2]["slot"] == 1
+    out = q.take(run=False)  # a failed run: the program's eval never ran
+    assert [recs[0]["env_steps"] for recs in out] == [64, 128, 256]
+    assert "eval_return" not in out[0][0] and "eval_return" not in out[2][0]
+    assert out[1][0]["eval_return"] == 0.5 and out[1][0]["eval_wall_time_s"] == 7.5
 
 
 def test_a_failed_runs_held_records_go_out_without_their_evals():
