@@ -45,7 +45,7 @@ def parse(argv: list[str]):
     change the saved state's shapes or its task."""
     from fpdrl_mjx.config import ConfigError, flag
     from fpdrl_mjx.presets import PAPER, PAPER_PROTOCOL, PRESETS, preset_for
-    from fpdrl_mjx.validate import FIXED_ON_RESTORE, takes_actor_log_prob
+    from fpdrl_mjx.validate import FIXED_ON_RESTORE, can_eval_beside, takes_actor_log_prob
 
     known = _pre_parse(argv)
     saved = None
@@ -80,11 +80,19 @@ def parse(argv: list[str]):
             f"actor on {rows} rows of each batch (--actor-batch-size), which must divide it; "
             "give --actor-batch-size too (equal to --batch-size: the whole batch)"
         )
-    given_here = any(a.replace("_", "-").split("=")[0] == flag("actor_log_prob") for a in argv)
-    if saved is None and not given_here and not takes_actor_log_prob(cfg):
+    named = {a.replace("_", "-").split("=")[0] for a in argv}
+    if saved is None and flag("actor_log_prob") not in named and not takes_actor_log_prob(cfg):
         # a preset's choice for the flow's log-prob (ant's exact density) where the run has no
         # such flow (the SAC mode, --algo td3, ...): the default, which the run ignores
         cfg = dataclasses.replace(cfg, actor_log_prob="trace")
+    beside_named = {flag("eval_beside"), "--no-" + flag("eval_beside")[2:]} & named
+    if saved is None and cfg.eval_beside and given.get("eval_beside") and not beside_named:
+        import jax
+
+        if not can_eval_beside(cfg, len(jax.devices())):
+            # the preset's evals beside training where this run's evals cannot be (several
+            # devices, sampled evals, no evals): in their own program, as --no-eval-beside
+            cfg = dataclasses.replace(cfg, eval_beside=False)
     if saved is not None:
         for f in FIXED_ON_RESTORE:
             if getattr(cfg, f) != getattr(saved, f):

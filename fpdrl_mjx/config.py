@@ -187,7 +187,8 @@ class Config:
     eval_beside: bool = False
     """Step the evals' envs in the training's own env steps (one physics batch, each eval on a
     frozen copy of the policy) instead of in a program of their own while training waits; an
-    eval's record comes once its episodes end. One device, deterministic evals."""
+    eval's record comes once its episodes end. One device, deterministic evals. The
+    locomotion presets turn it on where the run can take it."""
     run_dir: str | None = None
     """Output folder (default runs/<env>-<actor>-<critic>-<seed>-<timestamp>)."""
     checkpoint_every: int = 4_194_304

@@ -14,9 +14,14 @@ from typing import Any
 # Locomotion on a GPU: thousands of envs, large batches, a few updates per vectorised step. An
 # eval averages 128 episodes, as Brax's PPO and SAC do (their num_eval_envs): with 10, one fall
 # moves an ant's eval by hundreds, and a best eval by a wall-clock mark then rewards the noise.
+# The evals step beside training, in its own env steps (--eval-beside): in their own program
+# they paused ant's training for ~12% of its wall-clock, beside it they cost ~5% of its
+# updates/s. Where a run cannot take them so (several devices, sampled evals), they run in
+# their own program.
 LOCOMOTION: dict[str, Any] = dict(
-    num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_223_616, eval_episodes=128
-)
+    num_envs=2048, batch_size=8192, updates_per_step=8, total_steps=10_223_616, eval_episodes=128,
+    eval_beside=True,
+)  # fmt: skip
 
 # The flow's update is the loop's cost at that scale, so the flow's settings buy updates/s
 # (measured on ant, d = 8; BENCHMARKS.md has the runs, docs/logprob.md the densities):
@@ -151,9 +156,10 @@ PAPER: dict[str, Any] = dict(
     actor_log_prob="trace",
     reward_scale=1.0,
 )
-# The scale settings a preset may keep under `--preset paper`.
+# The scale settings a preset may keep under `--preset paper` (and how its evals run).
 SCALE = ("num_envs", "batch_size", "updates_per_step", "total_steps", "learning_starts",
-         "log_every", "eval_every", "eval_episodes", "buffer_size", "episode_length")  # fmt: skip
+         "log_every", "eval_every", "eval_episodes", "eval_beside", "buffer_size",
+         "episode_length")  # fmt: skip
 # The paper's protocol on gymnasium's v4 tasks (its Table 1: "one million" training steps, the
 # best eval of the last 10% of training, 10 episodes an eval): SAC's regime of one env and one
 # update of batch 256 per env step, a 1M replay buffer, 10,000 steps of uniform random actions

@@ -34,6 +34,13 @@ def takes_actor_log_prob(cfg: Config) -> bool:
     return cfg.actor == "flow" and cfg.algo in ("fpdrl", "sac")
 
 
+def can_eval_beside(cfg: Config, visible_devices: int) -> bool:
+    """Whether a run can step its evals beside training (--eval-beside): deterministic evals to
+    run, on one device (`visible_devices`: those the backend has, for --num-devices' default)."""
+    devices = visible_devices if cfg.num_devices is None else cfg.num_devices
+    return cfg.eval_episodes > 0 and cfg.eval_every > 0 and cfg.eval_deterministic and devices == 1
+
+
 def validate(
     cfg: Config,
     env_names: tuple[str, ...],

@@ -317,6 +317,22 @@ def test_locomotion_evals_average_128_episodes_as_brax_does():
     assert cli.parse(["--env", "inverted_pendulum", "--preset", "smoke"])[0].eval_episodes == 4
 
 
+def test_locomotion_evals_step_beside_training_where_the_run_can_take_them():
+    # the presets' --eval-beside on one device with deterministic evals (this CPU has one);
+    # where the run's evals cannot step beside training, in their own program; given, as given
+    beside = lambda *argv: cli.parse(list(argv))[0].eval_beside  # noqa: E731
+    for env in ("ant", "humanoid", "halfcheetah", "Ant-v4", "dmc/CheetahRun"):
+        assert beside("--env", env), env
+    assert beside("--env", "ant", "--preset", "paper") and beside("--env", "ant", "--seed", "3")
+    assert not beside("--env", "ant", "--num-devices", "2")
+    assert not beside("--env", "ant", "--no-eval-deterministic")
+    assert not beside("--env", "ant", "--eval-episodes", "0")
+    assert not beside("--env", "ant", "--no-eval-beside")
+    assert beside("--env", "ant", "--eval-beside", "--num-devices", "2")  # validate refuses it
+    assert not beside("--env", "Hopper-v4", "--preset", "paper")
+    assert not beside("--env", "inverted_pendulum") and not beside("--env", "point")
+
+
 def test_ant_presets_exact_density_is_dropped_where_the_run_has_no_flow_log_prob():
     # the SAC mode and the other algorithms run on ant's preset; the flag itself stays refused
     sac = cli.parse(["--env", "ant", "--actor", "gaussian", "--critic", "mean"])[0]
