@@ -290,6 +290,31 @@ def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     assert without_timing(read_metrics(crashed)) == without_timing(on_disk)
 
 
+def test_an_eval_due_as_a_slot_ends_takes_that_slot(run_a, tmp_path, monkeypatch):
+    """Evals every 2 chunks, an episode of 50 steps (4 chunks of 16), 2 slots: the eval due at
+    6 chunks takes slot 0, read at that chunk end first, not the eval program; at the run's end
+    (8) the slot not yet done and the last eval run in the program."""
+    cfg_a, _ = run_a
+    c, reads, programs, at = CHUNK, [], [], {}
+    results, run_eval = train_beside.results, eval_queue.run_eval
+    monkeypatch.setattr(train_beside, "results", lambda *a: reads.append(at["s"]) or results(*a))
+    monkeypatch.setattr(eval_queue, "run_eval", lambda *a: programs.append(at["s"]) or run_eval(*a))
+
+    class Spy(EvalQueue):
+        def read_done(self, state, iters_done):
+            at["s"] = iters_done * cfg_a.num_envs
+            return super().read_done(state, iters_done)
+
+    monkeypatch.setattr(train, "EvalQueue", Spy)
+    cfg = dataclasses.replace(
+        cfg_a, run_dir=str(tmp_path / "r"), total_steps=8 * c, eval_every=2 * c, eval_beside=True
+    )
+    assert cfg.eval_slots() == 2
+    r = train.train(cfg, quiet=True)
+    assert reads == [6 * c, 8 * c] and programs == [8 * c, 8 * c]
+    assert [x["env_steps"] for x in r.records if "eval_return" in x] == [2 * c, 4 * c, 6 * c, 8 * c]
+
+
 def test_an_eval_beside_training_is_read_once_its_episodes_have_ended():
     """Before its slot's episode length is up where every row has finished its first episode,
     not before; its returns and lengths are the slot's rows'."""
