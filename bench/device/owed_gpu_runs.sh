@@ -83,11 +83,12 @@ case "${1:-1}" in
       # them (humanoid takes ant's flow and critic settings, not measured against its own;
       # against its preset before them: TAG=before FLAGS="--actor-batch-size 8192
       # --flow-steps 4 --trace auto --actor-log-prob trace --num-layers 2
-      # --no-critic-layer-norm"; a user's first run, no compile cache: TAG=cold
-      # FLAGS="--compile-cache off" MINUTES=5.5; and with its evals stepped beside training:
-      # TAG=cold_beside FLAGS="--compile-cache off --eval-beside" MINUTES=5.5). An eval every 1M
-      # env steps (1.6 s each at 128 episodes on an H100 or H200 in its own program); the run
-      # dir comes back as
+      # --no-critic-layer-norm"; a user's first run, no compile cache, its evals stepped
+      # beside training as the preset has them: TAG=cold_default FLAGS="--compile-cache off"
+      # MINUTES=5.5; with its evals in their own program, as the runs tagged cold had them:
+      # TAG=cold_program FLAGS="--compile-cache off --no-eval-beside"). An eval every 1M env
+      # steps (1.6 s each at 128 episodes on an H100 or H200 in its own program); the run dir
+      # comes back as
       # $OUT/goal_<env>_seed<S>[_<TAG>].tgz and its console log (the compile times, the eval
       # program's among them) as the same name's .log: unpack the calls' archives here and join
       # them with python -m fpdrl_mjx.report goal_* --at-minutes 5 9
