@@ -139,9 +139,12 @@ def _rows_of(ev: EvalSlots, slot: int, *xs: jax.Array) -> list[np.ndarray]:
     return [x.reshape(*x.shape[:-1], slots, -1)[..., slot, :] for x in jax.device_get(xs)]
 
 
-def finished(ev: EvalSlots, slot: int) -> bool:
-    """Every row of the slot has ended its first episode (its record is complete)."""
-    return bool(_rows_of(ev, slot, ev.finished)[0].all())
+def finished(ev: EvalSlots) -> np.ndarray:
+    """[S]: whether every row of each slot has ended its first episode (its record is
+    complete), every member's; one transfer of the S x E flags."""
+    flags = np.asarray(jax.device_get(ev.finished))
+    flags = flags.reshape(*flags.shape[:-1], ev.steps.shape[-1], -1).all(axis=-1)
+    return flags.reshape(-1, flags.shape[-1]).all(axis=0)
 
 
 def results(ev: EvalSlots, slot: int) -> tuple[np.ndarray, np.ndarray]:

@@ -86,7 +86,7 @@ def parse(argv: list[str]):
         # such flow (the SAC mode, --algo td3, ...): the default, which the run ignores
         cfg = dataclasses.replace(cfg, actor_log_prob="trace")
     beside_named = {flag("eval_beside"), "--no-" + flag("eval_beside")[2:]} & named
-    if saved is None and cfg.eval_beside and given.get("eval_beside") and not beside_named:
+    if saved is None and given.get("eval_beside") and not beside_named:
         import jax
 
         if not can_eval_beside(cfg, len(jax.devices())):

@@ -140,11 +140,14 @@ class EvalQueue:
     def read_done(self, state: Any, iters_done: int) -> None:
         """Reads each eval beside training whose episodes have ended (or whose episode length
         is up at `iters_done`) from `state`, freeing its slot; its records stay in order."""
+        ended = None  # the slots' finished flags, fetched once where a length is not yet up
         for i in range(len(self._held)):
             records, job = self._held[i]
-            if isinstance(job, BesideEval) and (
-                iters_done >= job.done_at or beside.finished(state.evals, job.slot)
-            ):
+            if not isinstance(job, BesideEval):
+                continue
+            if iters_done < job.done_at and ended is None:
+                ended = beside.finished(state.evals)
+            if iters_done >= job.done_at or ended[job.slot]:
                 t = time.perf_counter()
                 evs = eval_summaries(self.cfg, *beside.results(state.evals, job.slot))
                 self._held[i] = (records, self._done(evs, t))

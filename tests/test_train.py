@@ -224,6 +224,25 @@ def test_an_eval_due_while_its_program_compiles_runs_later_on_that_policy(
     assert {r["env_steps"]: r["eval_return"] for r in on_disk if "eval_return" in r} == evals
 
 
+def spy_beside_evals(monkeypatch, num_envs: int) -> tuple[list[int], list[int]]:
+    """The env steps at which a run reads a slot beside training, and at which it runs the eval
+    program, each in order (lists filled as the run goes)."""
+    reads: list[int] = []
+    programs: list[int] = []
+    at = {}
+    results, run_eval = train_beside.results, eval_queue.run_eval
+    monkeypatch.setattr(train_beside, "results", lambda *a: reads.append(at["s"]) or results(*a))
+    monkeypatch.setattr(eval_queue, "run_eval", lambda *a: programs.append(at["s"]) or run_eval(*a))
+
+    class Spy(EvalQueue):
+        def read_done(self, state, iters_done):  # every read and run comes after one
+            at["s"] = iters_done * num_envs
+            return super().read_done(state, iters_done)
+
+    monkeypatch.setattr(train, "EvalQueue", Spy)
+    return reads, programs
+
+
 def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     run_a, tmp_path, monkeypatch
 ):
@@ -237,27 +256,7 @@ def test_evals_beside_training_return_the_programs_and_leave_training_as_it_was(
     same run: the held records come from the checkpoint, the two evals from the restored slots."""
     cfg_a, a = run_a
     c = CHUNK
-    reads: list[int] = []  # the env steps at which a slot was read, in order
-    programs: list[int] = []
-    results, run_eval = train_beside.results, eval_queue.run_eval
-    queue = {}
-
-    def spy_results(ev, slot):
-        reads.append(queue["steps"])
-        return results(ev, slot)
-
-    def spy_run_eval(*args):
-        programs.append(queue["steps"])
-        return run_eval(*args)
-
-    class Spy(EvalQueue):
-        def take(self, *args, state=None, iters_done=0, **kwargs):
-            queue["steps"] = iters_done * cfg_a.num_envs
-            return super().take(*args, state=state, iters_done=iters_done, **kwargs)
-
-    monkeypatch.setattr(train_beside, "results", spy_results)
-    monkeypatch.setattr(eval_queue, "run_eval", spy_run_eval)
-    monkeypatch.setattr(train, "EvalQueue", Spy)
+    reads, programs = spy_beside_evals(monkeypatch, cfg_a.num_envs)
     run_dir = tmp_path / "beside"
     cfg = dataclasses.replace(cfg_a, run_dir=str(run_dir), total_steps=12 * c, eval_beside=True)
     assert cfg.eval_slots() == 2 and cfg.checkpoint_every == 3 * c
@@ -295,17 +294,8 @@ def test_an_eval_due_as_a_slot_ends_takes_that_slot(run_a, tmp_path, monkeypatch
     6 chunks takes slot 0, read at that chunk end first, not the eval program; at the run's end
     (8) the slot not yet done and the last eval run in the program."""
     cfg_a, _ = run_a
-    c, reads, programs, at = CHUNK, [], [], {}
-    results, run_eval = train_beside.results, eval_queue.run_eval
-    monkeypatch.setattr(train_beside, "results", lambda *a: reads.append(at["s"]) or results(*a))
-    monkeypatch.setattr(eval_queue, "run_eval", lambda *a: programs.append(at["s"]) or run_eval(*a))
-
-    class Spy(EvalQueue):
-        def read_done(self, state, iters_done):
-            at["s"] = iters_done * cfg_a.num_envs
-            return super().read_done(state, iters_done)
-
-    monkeypatch.setattr(train, "EvalQueue", Spy)
+    c = CHUNK
+    reads, programs = spy_beside_evals(monkeypatch, cfg_a.num_envs)
     cfg = dataclasses.replace(
         cfg_a, run_dir=str(tmp_path / "r"), total_steps=8 * c, eval_every=2 * c, eval_beside=True
     )
