@@ -16,6 +16,7 @@ from fpdrl_mjx.compiling import EvalPrograms, compile_chunks, start_fresh
 from fpdrl_mjx.config import Config, ConfigError, RunControl
 from fpdrl_mjx.eval_queue import EvalQueue
 from fpdrl_mjx.metrics import MetricsWriter
+from fpdrl_mjx.presets import preset_for
 from fpdrl_mjx.progress import Progress, log_line
 from fpdrl_mjx.records import (
     check_finite,
@@ -36,6 +37,7 @@ from fpdrl_mjx.setup import (
     per_member,
     setup,
 )
+from fpdrl_mjx.validate import beside_obstacle
 
 # What a late eval adds to the console line (its chunk's training numbers were shown at once).
 EVAL_PROGRESS_KEYS = ("eval_return", "variants", "eval_best", "eval_worst")
@@ -254,8 +256,9 @@ def check_resumable(cfg: Config, control: RunControl, latest: int | None) -> Non
 
 
 def start_notes(cfg: Config) -> list[str]:
-    """What a user should know before the first chunk: a GPU-sized run on a CPU; eval and
-    checkpoint intervals that only chunk ends can honour."""
+    """What a user should know before the first chunk: a GPU-sized run on a CPU; a preset's
+    evals beside training that this run cannot take; eval and checkpoint intervals that only
+    chunk ends can honour."""
     notes = []
     if jax.default_backend() == "cpu" and cfg.num_envs > 256:
         notes.append(
@@ -263,6 +266,13 @@ def start_notes(cfg: Config) -> list[str]:
             "chunk); for a CPU smoke run try --preset smoke; for CUDA: pip install -e '.[cuda]'"
         )
     slots = cfg.eval_slots()
+    evals = cfg.eval_episodes > 0 and cfg.eval_every > 0
+    obstacle = beside_obstacle(cfg, len(jax.devices())) if evals and not cfg.eval_beside else None
+    if obstacle and preset_for(cfg.env, cfg.preset).get("eval_beside"):
+        notes.append(
+            f"note: the {cfg.preset or cfg.env} preset steps its evals beside training, but "
+            f"{obstacle}: they run in their own program, training waiting for each"
+        )
     if slots:
         notes.append(
             f"note: --eval-beside steps {slots} x {cfg.eval_episodes} eval envs beside the "

@@ -37,8 +37,19 @@ def takes_actor_log_prob(cfg: Config) -> bool:
 def can_eval_beside(cfg: Config, visible_devices: int) -> bool:
     """Whether a run can step its evals beside training (--eval-beside): deterministic evals to
     run, on one device (`visible_devices`: those the backend has, for --num-devices' default)."""
+    return beside_obstacle(cfg, visible_devices) is None
+
+
+def beside_obstacle(cfg: Config, visible_devices: int) -> str | None:
+    """What keeps a run's evals from stepping beside training (None: nothing)."""
     devices = visible_devices if cfg.num_devices is None else cfg.num_devices
-    return cfg.eval_episodes > 0 and cfg.eval_every > 0 and cfg.eval_deterministic and devices == 1
+    if cfg.eval_episodes <= 0 or cfg.eval_every <= 0:
+        return "the run has no evals"
+    if not cfg.eval_deterministic:
+        return "its evals sample their actions (--no-eval-deterministic)"
+    if devices != 1:
+        return f"it runs on {devices} devices"
+    return None
 
 
 def validate(

@@ -437,6 +437,17 @@ def test_start_notes_say_what_only_chunk_ends_can_honour():
     assert "GPU-sized run" in gpu_sized and "--preset smoke" in gpu_sized
     (beside,) = train.start_notes(pcfg("x", eval_beside=True))
     assert beside.startswith("note: --eval-beside steps 2 x 2 eval envs beside the 4 training")
+    # the ant preset's evals beside training, dropped where the run cannot take them (cli)
+    for argv, why in (
+        (["--num-devices", "2"], "it runs on 2 devices"),
+        (["--no-eval-deterministic"], "its evals sample their actions"),
+    ):
+        ant = cli.parse(["--env", "ant", *argv])[0]
+        (dropped,) = [n for n in train.start_notes(ant) if "preset steps its evals" in n]
+        assert f"the ant preset steps its evals beside training, but {why}" in dropped
+    for argv in ([], ["--no-eval-beside"], ["--eval-episodes", "0"]):
+        ant = cli.parse(["--env", "ant", *argv])[0]
+        assert not [n for n in train.start_notes(ant) if "preset steps its evals" in n], argv
 
 
 # ------------------------------------------------------------------------------------- eval
