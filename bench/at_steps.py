@@ -5,6 +5,9 @@ per run (per member of a --sweep / --num-seeds run).
     python -m bench.at_steps RUN_DIR [RUN_DIR ...] [--every 2097152] [--steps N ...]
         [--keys train_return eval_return alpha]
 
+A RUN_DIR may also be a results file of bench/results (`{"runs": {name: {"records": [...]}}}`):
+each of its runs is a column, so a new run sits beside a recorded one.
+
 A cell holds the keys' values, " / " between them, from the run's last record at or before the
 mark (a record per chunk: `--log-every`); "-" where the run has no record that early, or did
 not reach the mark, and for a key the record lacks. `python -m fpdrl_mjx.report --at-minutes`
@@ -14,6 +17,7 @@ is the equal-wall-clock view.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -28,11 +32,24 @@ KEYS = ("train_return", "eval_return", "alpha")
 def members(run_dir: Path) -> dict[str, list[dict[str, Any]]]:
     """A run dir's records by member: its name alone, or `name[label seed=S]` for the members
     of a run that trained several (their records carry "seed")."""
+    return by_member(run_dir.name, read_metrics(run_dir))
+
+
+def recorded(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """A bench/results file's runs by member, as `members` splits a run dir's."""
     out: dict[str, list[dict[str, Any]]] = {}
-    for rec in read_metrics(run_dir):
+    for name, run in json.loads(path.read_text())["runs"].items():
+        out.update(by_member(name, run["records"]))
+    return out
+
+
+def by_member(name: str, records: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """One run's records by member (`name`, or `name[label seed=S]` per member of several)."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for rec in records:
         variant, seed = sweep.record_member(rec)
-        name = run_dir.name if seed is None else sweep.member_name(run_dir.name, variant, seed)
-        out.setdefault(name, []).append(rec)
+        member = name if seed is None else sweep.member_name(name, variant, seed)
+        out.setdefault(member, []).append(rec)
     return out
 
 
@@ -79,9 +96,16 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--every and --steps take positive env-step counts")
     runs: dict[str, list[dict[str, Any]]] = {}
     for d in a.run_dirs:
-        if not (d / "metrics.jsonl").is_file():
+        if d.is_file() and d.suffix == ".json":
+            try:
+                found = recorded(d)
+            except (ValueError, KeyError, TypeError) as e:
+                p.error(f"{d}: not a results file with runs and their records ({e})")
+        elif (d / "metrics.jsonl").is_file():
+            found = members(d)
+        else:
             p.error(f"{d}: no metrics.jsonl")
-        for name, recs in members(d).items():  # two calls' run dirs may share a name
+        for name, recs in found.items():  # two calls' run dirs may share a name
             runs[f"{d.parent.name}/{name}" if name in runs else name] = recs
     last = max((r.get("env_steps", 0) for recs in runs.values() for r in recs), default=0)
     marks = a.steps or list(range(a.every, last + 1, a.every))

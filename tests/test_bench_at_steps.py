@@ -1,4 +1,4 @@
-"""bench/at_steps.py: runs side by side at equal env steps, from their metrics.jsonl."""
+"""bench/at_steps.py: runs side by side at equal env steps, from run dirs or a results file."""
 
 import json
 
@@ -53,3 +53,24 @@ def test_bad_input_is_one_line_and_status_2(tmp_path, capsys):
         at_steps.main([str(run), "--every", "0"])
     assert e.value.code == 2
     assert at_steps.main([str(run), "--every", "100"]) == 1  # no mark reached
+
+
+def test_a_results_file_gives_a_column_per_run(tmp_path, capsys):
+    # bench/results' layout: {"runs": {name: {"config": ..., "records": [...]}}}
+    runs = {
+        "goal_seed0": {"config": {}, "records": [{"env_steps": 10, "train_return": 3.0}]},
+        "goal_seed1": {"config": {}, "records": [{"env_steps": 10, "train_return": 4.0}]},
+    }
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"card": "x", "runs": runs}))
+    lever = write_run(tmp_path / "lever", [{"env_steps": 10, "train_return": 5.0}])
+    argv = [str(results), str(lever), "--steps", "10", "--keys", "train_return"]
+    assert at_steps.main(argv) == 0
+    head, _, row = capsys.readouterr().out.splitlines()
+    assert [c.strip() for c in head.split("|")[2:-1]] == ["goal_seed0", "goal_seed1", "lever"]
+    assert row == "| 0.00M | 3.0 | 4.0 | 5.0 |"
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"curves": {}}))
+    with pytest.raises(SystemExit) as e:
+        at_steps.main([str(other)])
+    assert e.value.code == 2 and "not a results file" in capsys.readouterr().err
