@@ -138,6 +138,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
     wall0 = t0 - (max([rundir.last_wall_time(run_dir, start), *held_wall]) if resuming else 0.0)
     iters_done = start // cfg.num_envs
     env_steps, chunks_done, gap_noted, held_noted = start, 0, False, False
+    start_s: float | None = None
     # Only an estimated log pi (the flow's trace modes) can part from the true one.
     traced_logp = s.programs.actor.has_density and not s.programs.actor.exact_log_prob
     evals = EvalQueue(cfg, eval_fn, clock=lambda: time.perf_counter() - wall0)
@@ -171,6 +172,8 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 if n not in chunk_fns:  # the last chunk, shorter: its own program
                     chunk_fns.update(compile_chunks(s, state, [n], say)[0])
                 t = time.perf_counter()
+                if start_s is None:  # init/restore, compile and the rest of the start
+                    start_s = t - t0
                 state, metrics = chunk_fns[n](state, s.hyper)
                 ms = per_member(cfg, metrics)  # the one host sync of a chunk
                 dt = time.perf_counter() - t
@@ -181,6 +184,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 records = chunk_records(cfg, ms, env_steps, n, dt, time.perf_counter() - wall0)
                 for record in records:
                     record["compile_s"] = compile_s  # of this process's train_chunk
+                    record["start_s"] = start_s  # its start, to the first chunk's dispatch
                 last = schedule.finished(iters_done) or schedule.out_of_time()
                 stopping = stop.signal is not None or chunks_done == stop_after
                 save = schedule.checkpoint_due(env_steps, last or stopping)

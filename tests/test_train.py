@@ -411,7 +411,7 @@ def test_max_minutes_stops_after_the_chunk_past_the_budget(run_a, tmp_path):
     assert r.interrupted and int(r.state.env_steps) == CHUNK
     recs = read_metrics(cfg.run_dir)
     assert [x["env_steps"] for x in recs] == [CHUNK] and "eval_return" in recs[0]
-    assert recs[0]["wall_time_s"] >= recs[0]["compile_s"]
+    assert recs[0]["wall_time_s"] >= recs[0]["start_s"] >= recs[0]["compile_s"] > 0
     assert steps_on_disk(cfg.run_dir) == [CHUNK]
 
 
