@@ -108,7 +108,9 @@ def start_fresh(s: Setup, lengths: list[int], say) -> tuple[Any, dict[int, Any],
     pool = ThreadPoolExecutor(1, thread_name_prefix="compile-train")
     pending = pool.submit(lambda: compile_chunks(s, s.programs.abstract_state, lengths, say))
     try:
+        t = time.perf_counter()
         state = s.init_state()
+        say(f"initialised the state in {time.perf_counter() - t:.1f} s (init's compile included)")
         fns, compile_s = pending.result()
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)

@@ -749,8 +749,10 @@ def test_a_fresh_start_compiles_train_chunk_while_init_runs(tmp_path, monkeypatc
 
     monkeypatch.setattr(compiling, "compile_chunks", compile_chunks)
     monkeypatch.setattr(Setup, "init_state", init_state)
-    state, fns, compile_s = compiling.start_fresh(s, lengths, lambda msg: None)
+    said: list[str] = []
+    state, fns, compile_s = compiling.start_fresh(s, lengths, said.append)
     assert list(fns) == lengths and compile_s > 0
+    assert [m for m in said if m.startswith("initialised the state in ")], said
     monkeypatch.undo()
     serial = s.init_state()
     assert_trees_equal(state, serial)
