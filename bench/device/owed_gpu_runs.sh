@@ -121,6 +121,7 @@ case "${1:-1}" in
         case $v in
           # FastSAC's regime: gamma 0.97, tau 0.125, 768-wide critics
           gamma0.97) flags="--gamma 0.97" ;;
+          gamma0.97_tau0.1) flags="--gamma 0.97 --tau 0.1" ;;  # both at once: split them if it helps
           tau0.1) flags="--tau 0.1" ;;
           critic512) flags="--critic-hidden 512 512 512" ;;
           critic_lr1e-3) flags="--critic-lr 1e-3" ;;
