@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shlex
 import subprocess
@@ -143,6 +144,15 @@ def return_by(points: list[dict], minutes: float) -> float | None:
     return max(done) if done else None
 
 
+def mean_before(points: list[dict], minutes: float) -> float | None:
+    """The mean eval return over the minute before the mark (a best eval rewards one lucky eval;
+    this is the curve's level there); None where no eval falls in it."""
+    lo, hi = 60 * (minutes - 1), 60 * minutes
+    now = [q["eval_return"] for q in points
+           if lo < q["wall_s"] <= hi and q["eval_return"] is not None]  # fmt: skip
+    return sum(now) / len(now) if now else None
+
+
 def ended_before(points: list[dict], minutes: float) -> bool:
     """Whether the curve stops short of the mark (a run cut by --max-minutes, or a trainer whose
     steps ran out): its cell there is its best over a shorter run."""
@@ -185,12 +195,17 @@ def main() -> int:
     p.add_argument("--sac-envs", type=int, default=128)
     p.add_argument("--sac-steps", type=int, default=20_000_000)
     p.add_argument("--evals", type=int, default=40, help="Brax evaluations over its steps")
+    p.add_argument("--marks", type=float, nargs="+", default=None,
+                   help="the tables' wall-clock marks in minutes (default: 2, 5, 8, 10 below "
+                   "--minutes, and --minutes)")  # fmt: skip
     p.add_argument("--out-dir", type=Path, default=Path("learning"))
     p.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.child:
         child_brax(a.child, a)
         return 0
+    if a.marks and not all(math.isfinite(m) and m > 0 for m in a.marks):
+        p.error("--marks: minutes above 0")
     if "ours" in a.trainers:
         refuse_taken(p, a.out_dir / "ours")
     if "brax_ppo" in a.trainers and a.env not in PPO_SETTINGS:
@@ -219,19 +234,24 @@ def main() -> int:
         print(f"{name}: {len(pts)} points in {time.perf_counter() - t:.0f} s{last}", flush=True)
         save()  # after each trainer: a call cut short keeps the ones done
     plot(curves, a.out_dir / "learning.png", a.env)
-    marks = sorted({m for m in (2, 5, 8, 10) if m < a.minutes} | {a.minutes})
-    print(f"\n{a.env}: best eval return reached by each wall-clock mark (minutes)")
-    print(f"{'trainer':10} " + " ".join(f"{m:>8g}" for m in marks))
+    marks = sorted(a.marks or {m for m in (2, 5, 8, 10) if m < a.minutes} | {a.minutes})
     short = False
-    for name, pts in curves.items():
-        cells = []
-        for m in marks:
-            c, cut = return_by(pts, m), ended_before(pts, m)
-            short |= cut and c is not None
-            cells.append("       -" if c is None else f"{c:>7.0f}" + ("*" if cut else " "))
-        print(f"{name:10} " + " ".join(cells))
+    for what, value in (("best eval return reached by", return_by),
+                        ("mean eval return over the minute before", mean_before)):  # fmt: skip
+        print(f"\n{a.env}: {what} each wall-clock mark (minutes)")
+        print(f"{'trainer':10} " + " ".join(f"{m:>8g}" for m in marks))
+        for name, pts in curves.items():
+            cells = []
+            for m in marks:
+                c, cut = value(pts, m), ended_before(pts, m)
+                short |= cut and c is not None
+                cells.append("       -" if c is None else f"{c:>7.0f}" + ("*" if cut else " "))
+            print(f"{name:10} " + " ".join(cells))
     if short:
-        print("*: the curve ends before this mark; the cell is its best over its length")
+        print(
+            "*: the curve ends before this mark: a best over its length, a mean over the part of "
+            "the minute it reached"
+        )
     return 0
 
 

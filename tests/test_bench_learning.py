@@ -64,3 +64,27 @@ def test_ppo_settings_by_task():
     assert (small["num_envs"], small["batch_size"]) == (16, 128)
     assert small["batch_size"] * 32 % small["num_envs"] == 0
     assert L.PPO_SETTINGS["ant"]["num_envs"] == 4096  # the table itself is left as it was
+
+
+def test_tables_by_mark_take_the_best_and_the_minute_before(tmp_path, monkeypatch, capsys):
+    pts = [{"wall_s": w, "env_steps": 0, "eval_return": r}
+           for w, r in ((50, 100.0), (130, 900.0), (170, 300.0), (230, None))]  # fmt: skip
+    assert L.return_by(pts, 3) == 900.0 and L.mean_before(pts, 3) == 600.0
+    assert L.mean_before(pts, 4) is None and L.mean_before(pts, 1) == 100.0
+    f = tmp_path / "a.json"
+    f.write_text(json.dumps({"args": {"env": "ant"}, "curves": {"ours": pts}}))
+    argv = ["bench.learning", "--env", "ant", "--merge", str(f), "--trainers", "--marks", "1",
+            "3", "5", "--out-dir", str(tmp_path / "out")]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    assert L.main() == 0
+    out = capsys.readouterr().out.splitlines()
+    best, mean = (
+        out.index("ant: best eval return reached by each wall-clock mark (minutes)"),
+        out.index("ant: mean eval return over the minute before each wall-clock mark (minutes)"),
+    )
+    assert out[best + 2].split() == ["ours", "100", "900", "900*"]
+    assert out[mean + 2].split() == ["ours", "100", "600", "-"]
+    monkeypatch.setattr(sys, "argv", [*argv[:-4], "0", "--out-dir", str(tmp_path / "o")])
+    with pytest.raises(SystemExit) as e:
+        L.main()
+    assert e.value.code == 2 and "--marks: minutes above 0" in capsys.readouterr().err
