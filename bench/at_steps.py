@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         if d.is_file() and d.suffix == ".json":
             try:
                 found = recorded(d)
-            except (ValueError, KeyError, TypeError) as e:
+            except (ValueError, KeyError, TypeError, AttributeError) as e:
                 p.error(f"{d}: not a results file with runs and their records ({e})")
         elif (d / "metrics.jsonl").is_file():
             found = members(d)
