@@ -226,9 +226,13 @@ class Config:
         chunk = self.iters_per_chunk()
         return chunk * max(1, math.ceil(self.eval_every / self.num_envs / chunk))
 
+    def has_evals(self) -> bool:
+        """Evals during the run (--eval-episodes and --eval-every above 0)."""
+        return self.eval_episodes > 0 and self.eval_every > 0
+
     def eval_slots(self) -> int:
         """--eval-beside: the evals the state steps at once (0: evals in their own program)."""
-        if not (self.eval_beside and self.eval_episodes > 0 and self.eval_every > 0):
+        if not (self.eval_beside and self.has_evals()):
             return 0
         from fpdrl_mjx.beside import num_slots
 

@@ -73,6 +73,7 @@ class EvalQueue:
         self._held: deque[tuple[list[dict[str, Any]], Job]] = deque()
         self.last_eval: list[dict[str, float]] | None = None  # per member, of the newest eval
         self._waiting = False
+        self._read_at: int | None = None  # the vectorised steps of the last read_done
 
     def add(self, records: list[dict[str, Any]], state: Any = None, key: Any = None) -> None:
         """A chunk's records, with the eval of its end where `state` and `key` are given."""
@@ -139,7 +140,11 @@ class EvalQueue:
 
     def read_done(self, state: Any, iters_done: int) -> None:
         """Reads each eval beside training whose episodes have ended (or whose episode length
-        is up at `iters_done`) from `state`, freeing its slot; its records stay in order."""
+        is up at `iters_done`) from `state`, freeing its slot; its records stay in order. Once a
+        chunk end: an eval started after it cannot be done at that same step."""
+        if iters_done == self._read_at:
+            return
+        self._read_at = iters_done
         ended = None  # the slots' finished flags, fetched once where a length is not yet up
         for i in range(len(self._held)):
             records, job = self._held[i]

@@ -270,8 +270,8 @@ def start_notes(cfg: Config) -> list[str]:
             "chunk); for a CPU smoke run try --preset smoke; for CUDA: pip install -e '.[cuda]'"
         )
     slots = cfg.eval_slots()
-    evals = cfg.eval_episodes > 0 and cfg.eval_every > 0
-    obstacle = beside_obstacle(cfg, len(jax.devices())) if evals and not cfg.eval_beside else None
+    dropped = cfg.has_evals() and not cfg.eval_beside
+    obstacle = beside_obstacle(cfg, len(jax.devices())) if dropped else None
     if obstacle and preset_for(cfg.env, cfg.preset).get("eval_beside"):
         notes.append(
             f"note: the {cfg.preset or cfg.env} preset steps its evals beside training, but "

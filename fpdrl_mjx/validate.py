@@ -43,7 +43,7 @@ def can_eval_beside(cfg: Config, visible_devices: int) -> bool:
 def beside_obstacle(cfg: Config, visible_devices: int) -> str | None:
     """What keeps a run's evals from stepping beside training (None: nothing)."""
     devices = visible_devices if cfg.num_devices is None else cfg.num_devices
-    if cfg.eval_episodes <= 0 or cfg.eval_every <= 0:
+    if not cfg.has_evals():
         return "the run has no evals"
     if not cfg.eval_deterministic:
         return "its evals sample their actions (--no-eval-deterministic)"
@@ -170,7 +170,7 @@ def validate(
     need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")
     need(cfg.eval_episodes >= 0, "eval_episodes", "an integer >= 0")
     if cfg.eval_beside:
-        need(cfg.eval_episodes > 0 and cfg.eval_every > 0, "eval_beside",
+        need(cfg.has_evals(), "eval_beside",
              "evals to run (--eval-episodes and --eval-every above 0)")  # fmt: skip
         need(cfg.eval_deterministic, "eval_beside", "deterministic evals (--eval-deterministic)")
         need(num_devices == 1, "eval_beside", "a run on one device (--num-devices 1)")
