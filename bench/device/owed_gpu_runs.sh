@@ -114,14 +114,16 @@ case "${1:-1}" in
         train diag_$v "$m" ckpt -- --env ant --num-envs 2048 --eval-every 2097152 $flags
       done ;;
   25) # issue 25: levers on the ant preset (one Transformer block, LayerNorm critics), as single
-      # runs, MINUTES (4: ~15-17M env steps) each with the card to itself, two a call (VARIANTS:
-      # any of those below); the run dirs come back as $OUT/lever_<variant>.tgz: unpack them here
-      # and set them beside the preset's run at equal env steps with python -m bench.at_steps
-      for v in ${VARIANTS:-gamma0.97 tau0.1}; do
+      # runs, MINUTES (4: ~19M env steps) each with the card to itself, two a call (VARIANTS:
+      # any of those below; SEED: another seed, its run named lever_<variant>_s<SEED>; FLAGS: added
+      # to each, e.g. --compile-cache off); the run dirs come back as $OUT/lever_<variant>.tgz:
+      # unpack them here and set them beside the preset's runs at equal env steps with
+      # python -m bench.at_steps (hosts' compile times differ by 15-20 s: not by wall-clock)
+      for v in ${VARIANTS:-critic512 actor_lr1e-3}; do
         case $v in
           # FastSAC's regime: gamma 0.97, tau 0.125, 768-wide critics
           gamma0.97) flags="--gamma 0.97" ;;
-          gamma0.97_tau0.1) flags="--gamma 0.97 --tau 0.1" ;;  # both at once: split them if it helps
+          gamma0.97_tau0.1) flags="--gamma 0.97 --tau 0.1" ;;  # together the preset's equal per env step
           tau0.1) flags="--tau 0.1" ;;
           critic512) flags="--critic-hidden 512 512 512" ;;
           critic_lr1e-3) flags="--critic-lr 1e-3" ;;
@@ -140,7 +142,8 @@ case "${1:-1}" in
           batch4096) flags="--batch-size 4096" ;;  # half the target's rows
           *) echo "block 25: unknown variant $v"; continue ;;
         esac
-        train lever_$v "${MINUTES:-4}" - -- --env ant --num-envs 2048 --eval-every 2097152 $flags
+        train "lever_$v${SEED:+_s$SEED}" "${MINUTES:-4}" - -- --env ant --num-envs 2048 --eval-every 2097152 \
+          $flags ${SEED:+--seed "$SEED"} ${FLAGS:-}
       done ;;
   26) # issue 25: the default ant command's cold start: first a run of MINUTES (2) into an
       # empty cache, as a user's first run (train_chunk compiling beside init; its first chunk
