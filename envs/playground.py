@@ -108,6 +108,9 @@ class PlaygroundVecEnv:
         if repeat != 1:
             raise ValueError(f"{name}: action_repeat {repeat} is not supported (only 1)")
         self.action_size = int(self.env.action_size)
+        # Under a jit of its own, so that a program resetting more than once traces the physics
+        # once (as BraxVecEnv's).
+        self._reset_jit = jax.jit(self._reset_one)
         obs = self._single_spec.obs
         if not isinstance(obs, jax.ShapeDtypeStruct) or obs.ndim != 1:
             raise ValueError(f"{name}: only flat vector observations are supported")
@@ -129,7 +132,7 @@ class PlaygroundVecEnv:
 
     @functools.cached_property
     def _single_spec(self) -> Any:
-        return jax.eval_shape(self._reset_one, jax.random.PRNGKey(0))
+        return jax.eval_shape(self._reset_jit, jax.random.PRNGKey(0))
 
     @property
     def obs_size(self) -> int:
@@ -147,7 +150,7 @@ class PlaygroundVecEnv:
         )
 
     def _reset_physics(self, keys: jax.Array) -> tuple[Any, jax.Array]:
-        pstate = strong(jax.vmap(self._reset_one)(keys), self._single_spec)
+        pstate = strong(jax.vmap(self._reset_jit)(keys), self._single_spec)
         return pstate, pstate.obs
 
     def reset(self, key: jax.Array, num_envs: int) -> EnvState:

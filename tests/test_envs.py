@@ -156,6 +156,23 @@ def test_reset_state(pendulum):
     np.testing.assert_array_equal(s.step_count, 0)
 
 
+def test_a_program_resetting_twice_traces_the_physics_once(monkeypatch):
+    """Init resets its envs and then the eval slots: one trace of the task's reset (the physics'
+    forward pass) serves both calls (the second would trace it again without reset's jit)."""
+    from brax.envs.inverted_pendulum import InvertedPendulum
+
+    traced = []
+    reset = InvertedPendulum.reset
+    counted = lambda self, rng: traced.append(1) or reset(self, rng)
+    monkeypatch.setattr(InvertedPendulum, "reset", counted)
+    env = envs.make("inverted_pendulum")
+    assert env.obs_size == 4 and len(traced) == 1  # the state's shapes, traced
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    both = jax.eval_shape(jax.jit(lambda k: (env.reset(k, N), env.reset(k, 2 * N))), key)
+    assert both[0].obs.shape == (N, 4) and both[1].obs.shape == (2 * N, 4)
+    assert len(traced) <= 2
+
+
 def test_termination_keeps_final_observation(pendulum, brax_single_step):
     # Constant pushes of different size/sign so the envs fall at different steps.
     action = jnp.array([[1.0], [-1.0], [0.3], [-0.3]], jnp.float32)
