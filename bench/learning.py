@@ -1,8 +1,9 @@
 """Eval return against wall-clock for a fixed time budget: ours vs Brax PPO vs Brax SAC.
 
 Each trainer runs in its own process for `--minutes` (compile included: that is what a user
-waits for; clocks start before init and compile, after imports), logging (wall seconds, env
-steps, eval return) as it goes; one still running at the budget is stopped and keeps its log.
+waits for; after imports, ours from its setup on, the tracing of its programs included, Brax's
+from its train() on, after its env is built), logging (wall seconds, env steps, eval return)
+as it goes; one still running at the budget is stopped and keeps its log.
 One PNG with the three curves, a JSON of all points (rewritten after each trainer, so a call cut
 short keeps what finished), and a table of the best return reached by 2, 5, 8 and 10 minutes.
 The trainers can run in separate calls (`--trainers brax_sac`) and be put together after with
@@ -93,11 +94,11 @@ def child_brax(algo: str, a: argparse.Namespace) -> None:
 
 
 def run_ours(a: argparse.Namespace) -> list[dict]:
-    # --max-minutes counts init and compile, like the Brax children's clock; the chunk that ends
-    # past it, the final eval and the plot follow, so allow a margin.
+    # --max-minutes counts setup, init and compile, like the Brax children's clock; the chunk
+    # that ends past it, the final eval and the plot follow, so allow a margin.
     t = train(a.env, a.out_dir / "ours", "--seed", str(a.seed), "--max-minutes", str(a.minutes),
               *shlex.split(a.ours_flags), timeout=60 * a.minutes + 600)  # fmt: skip
-    # wall_time_s counts from the start of init + compile, like Brax's clock from train() on;
+    # wall_time_s counts from the start of setup, like Brax's clock from train() on;
     # an eval at the time its result was in, as Brax's report after they have run.
     return [
         {"wall_s": eval_wall_time(r), "env_steps": r["env_steps"], "eval_return": r["eval_return"]}

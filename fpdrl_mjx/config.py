@@ -279,8 +279,8 @@ class RunControl:
     Never saved with the run: a resume may set these afresh."""
 
     max_minutes: float | None = None
-    """Stop once this process has run this many minutes, init and compile included (the first
-    chunk to end past it is the last: evaluate, checkpoint, exit 0); resumable."""
+    """Stop this many minutes after the run's setup began, tracing, init and compile included
+    (the first chunk to end past it is the last: evaluate, checkpoint, exit 0); resumable."""
     restore: str | None = None
     """Continue the run in this RUN_DIR from its newest checkpoint, with its saved config."""
     eval_only: bool = False

@@ -15,7 +15,7 @@ from fpdrl_mjx.update import UPDATE_KEYS
 # Metrics that measure time, not learning: they differ between otherwise identical runs.
 TIMING_KEYS = (
     "wall_time_s", "env_steps_per_s", "updates_per_s", "eval_time_s", "eval_wall_time_s",
-    "compile_s", "start_s", "peak_memory_gb",
+    "compile_s", "setup_s", "start_s", "peak_memory_gb",
 )  # fmt: skip
 
 PROGRESS_KEYS = ("env_steps_per_s", "updates_per_s", "eval_return", "train_return", "alpha")

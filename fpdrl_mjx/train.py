@@ -68,12 +68,13 @@ def train(
     signal would: used by the resume tests.
     """
     control = control or RunControl()
+    t0 = time.perf_counter()  # the run's clock: its setup (the programs' tracing) counts
     s = setup(cfg, control)
     with auto_warp_note(s.auto_warp):
-        return _train(s, control, quiet, stop_after_chunks)
+        return _train(s, control, quiet, stop_after_chunks, t0)
 
 
-def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -> Result:
+def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None, t0: float) -> Result:
     cfg = s.cfg
     primary = jax.process_index() == 0  # of several hosts, one logs; all take part in the rest
     verbose = primary and not quiet
@@ -96,7 +97,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
         say(note)
 
     ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints, save_buffer=cfg.checkpoint_buffer)
-    t0 = time.perf_counter()
+    setup_s = time.perf_counter() - t0  # config, env, the programs traced; before init/restore
     try:
         if resuming:
             state = ckpt.restore(s.programs.abstract_state, control.checkpoint_step)
@@ -130,8 +131,8 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
         + (f"resumed at step {start} | " if resuming else "")
         + f"run dir {run_dir}"
     )
-    # wall_time_s counts from the start of init/restore + compile (what a user waits for, and
-    # how Brax's progress times count); a resumed run continues its clock.
+    # wall_time_s counts from the start of setup (what a user waits for after the imports, as
+    # Brax's progress times count from its train() on); a resumed run continues its clock.
     pending = ckpt.read_metadata(start).get("pending_evals", []) if resuming else []
     written = rundir.written_steps(run_dir, start) if resuming else set()
     held_wall = [r["wall_time_s"] for p in pending for r in p["records"]]
@@ -172,7 +173,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 if n not in chunk_fns:  # the last chunk, shorter: its own program
                     chunk_fns.update(compile_chunks(s, state, [n], say)[0])
                 t = time.perf_counter()
-                if start_s is None:  # init/restore, compile and the rest of the start
+                if start_s is None:  # setup, init/restore, compile and the rest of the start
                     start_s = t - t0
                 state, metrics = chunk_fns[n](state, s.hyper)
                 ms = per_member(cfg, metrics)  # the one host sync of a chunk
@@ -185,6 +186,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None) -
                 for record in records:
                     record["compile_s"] = compile_s  # of this process's train_chunk
                     record["start_s"] = start_s  # its start, to the first chunk's dispatch
+                    record["setup_s"] = setup_s
                 last = schedule.finished(iters_done) or schedule.out_of_time()
                 stopping = stop.signal is not None or chunks_done == stop_after
                 save = schedule.checkpoint_due(env_steps, last or stopping)

@@ -405,13 +405,16 @@ def test_resume_is_bit_for_bit(run_a, tmp_path):
 
 
 def test_max_minutes_stops_after_the_chunk_past_the_budget(run_a, tmp_path):
-    """The budget counts init and compile (here alone past it): one chunk, then eval + save."""
+    """The budget counts setup, init and compile (here alone past it): one chunk, then eval +
+    save; the clock's start is the run's setup (its programs' tracing counts)."""
     cfg = dataclasses.replace(run_a[0], run_dir=str(tmp_path / "m"))
     r = train.train(cfg, RunControl(max_minutes=1e-6), quiet=True)
     assert r.interrupted and int(r.state.env_steps) == CHUNK
     recs = read_metrics(cfg.run_dir)
     assert [x["env_steps"] for x in recs] == [CHUNK] and "eval_return" in recs[0]
-    assert recs[0]["wall_time_s"] >= recs[0]["start_s"] >= recs[0]["compile_s"] > 0
+    first = recs[0]
+    assert first["wall_time_s"] >= first["start_s"] >= first["setup_s"] + first["compile_s"]
+    assert first["setup_s"] > 0 and first["compile_s"] > 0
     assert steps_on_disk(cfg.run_dir) == [CHUNK]
 
 
