@@ -98,6 +98,7 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None, t
 
     ckpt = Checkpointer(run_dir, keep=cfg.keep_checkpoints, save_buffer=cfg.checkpoint_buffer)
     setup_s = time.perf_counter() - t0  # config, env, the programs traced; before init/restore
+    say(f"set up in {setup_s:.1f} s (the config checked, the env built, the programs traced)")
     try:
         if resuming:
             state = ckpt.restore(s.programs.abstract_state, control.checkpoint_step)

@@ -612,7 +612,7 @@ def test_kill_9_mid_save_resumes_from_the_last_complete_checkpoint(
     assert cli.main(["--restore", "run", "--total-steps", str(last + 2 * CHUNK)]) == 0
     out = capsys.readouterr().out
     assert f"resumed at step {last} " in out, out
-    assert "compiling the training program (train_chunk) ..." in out, out
+    assert "set up in " in out and "compiling the training program (train_chunk) ..." in out, out
     assert steps_on_disk("run")[-1] == last + 2 * CHUNK
     assert not [n for n in os.listdir(ckpts) if TMP_SUFFIX in n]  # stale tmp dirs removed
     # Records the killed run logged past its last checkpoint were dropped: one per chunk.
