@@ -139,7 +139,8 @@ case "${1:-1}" in
           layers2) flags="--num-layers 2" ;;
           critic_plain) flags="--no-critic-layer-norm" ;;
           # cost levers (compare by wall-clock too: python -m fpdrl_mjx.report lever_* --at-minutes 4)
-          batch4096) flags="--batch-size 4096" ;;  # half the target's rows
+          batch4096) flags="--batch-size 4096" ;;  # half the target's rows: 30% less per env step
+          batch16384) flags="--batch-size 16384 --actor-batch-size 1024" ;;  # twice the rows (the actor's share kept)
           *) echo "block 25: unknown variant $v"; continue ;;
         esac
         train "lever_$v${SEED:+_s$SEED}" "${MINUTES:-4}" - -- --env ant --num-envs 2048 --eval-every 2097152 \
