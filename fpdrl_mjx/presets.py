@@ -9,7 +9,10 @@ from __future__ import annotations
 from typing import Any
 
 # Step counts are whole chunks (--log-every), so that no run needs a second, shorter program
-# for its last chunk: 10,223,616 is 39 chunks of 262,144 (~10M).
+# for its last chunk: 10,223,616 is 39 chunks of 262,144 (~10M). Ant and humanoid run for
+# about 9 minutes of a first run on an H100, compile and evals included (45,088,768 = 172 chunks
+# and 30,670,848 = 117: the env steps their preset's runs reached by then), the horizon their
+# results are measured at beside Brax PPO's.
 
 # Locomotion on a GPU: thousands of envs, large batches, a few updates per vectorised step. An
 # eval averages 128 episodes, as Brax's PPO and SAC do (their num_eval_envs): with 10, one fall
@@ -42,9 +45,18 @@ FLOW_AT_SCALE: dict[str, Any] = dict(
 # The critics' LayerNorm (FastTD3's and FastSAC's critics): on ant it lifts the train return per
 # env step past the plateau the flow reaches without it (near 2,100 from ~8M env steps on).
 CRITIC_AT_SCALE: dict[str, Any] = dict(critic_layer_norm=True)
+# Ant's and humanoid's results are measured with an eval every 1M env steps (two eval slots
+# beside training, as an episode lasts 2M), so their default command is that run.
+EVAL_AS_MEASURED: dict[str, Any] = dict(eval_every=1_048_576)
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "ant": {**LOCOMOTION, **FLOW_AT_SCALE, **CRITIC_AT_SCALE},
+    "ant": {
+        **LOCOMOTION,
+        **FLOW_AT_SCALE,
+        **CRITIC_AT_SCALE,
+        **EVAL_AS_MEASURED,
+        "total_steps": 45_088_768,
+    },
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,
     "walker2d": LOCOMOTION,
@@ -56,7 +68,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         **LOCOMOTION,
         **FLOW_AT_SCALE,
         **CRITIC_AT_SCALE,
-        "total_steps": 20_185_088,
+        **EVAL_AS_MEASURED,
+        "total_steps": 30_670_848,
         "reward_scale": 0.1,
     },
     "HalfCheetah-v4": LOCOMOTION,

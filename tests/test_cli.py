@@ -284,7 +284,12 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert (humanoid.trace, humanoid.actor_log_prob) == ("hutchinson2", "exact")
     assert (humanoid.flow_steps, humanoid.actor_batch_size) == (2, 512)
     assert (humanoid.num_layers, humanoid.critic_layer_norm) == (1, True)
-    assert (humanoid.reward_scale, humanoid.total_steps) == (0.1, 20_185_088)
+    assert (humanoid.reward_scale, humanoid.total_steps) == (0.1, 30_670_848)
+    # ant and humanoid run for the ~9 minutes their results are measured at, in whole chunks
+    ant_steps = cli.parse(["--env", "ant"])[0].total_steps
+    assert ant_steps == 45_088_768 and ant_steps % 262_144 == humanoid.total_steps % 262_144 == 0
+    # with an eval every 1M env steps, as those results are measured: two slots beside training
+    assert cli.parse(["--env", "ant"])[0].eval_slots() == humanoid.eval_slots() == 2
     assert cli.parse(["--env", "halfcheetah"])[0].trace == "auto"  # not measured there: the paper's
     # --preset paper: the env's scale, the paper's (and standard SAC's) values
     paper, ant = cli.parse(["--env", "ant", "--preset", "paper"])[0], cli.parse(["--env", "ant"])[0]

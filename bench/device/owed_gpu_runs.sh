@@ -377,4 +377,17 @@ PY
         2>&1 | grep -v -iE "warn|warp" | tail -4
       timeout 280 python -m bench.eval_beside --out "$OUT"/eval_beside.json -- --env ant 2>&1 \
         | grep -v -iE "warn|warp" | tail -8 ;;
+  29) # issue 25's goal as a user runs it: the default command itself on ENV (ant), one seed
+      # (SEED) a call, no compile cache (a first run): its preset's 45M env steps (~9 minutes on
+      # an H100), an eval every 1M beside training, checkpoints every 4.2M with the replay
+      # buffer (the goal runs of block 23 had none: what they cost); --max-minutes (MINUTES, 9)
+      # only guards the call's limit. The run dir (checkpoints dropped) comes back as
+      # $OUT/default_<env>_seed<S>.tgz, its console as .log: python -m fpdrl_mjx.report
+      # default_* --at-minutes 3 4 5 9, and the records' setup_s
+      name=default_${ENV:-ant}_seed${SEED:-0}
+      timeout 575 python run.py --env "${ENV:-ant}" --num-envs 2048 --seed "${SEED:-0}" \
+        --compile-cache off --max-minutes "${MINUTES:-9}" --run-dir "$OUT/$name" 2>&1 \
+        | tee "$OUT/$name.log" | grep -v -iE "warn|warp" | tail -4
+      rm -rf "$OUT/$name/checkpoints"
+      (cd "$OUT" && tar czf "$name.tgz" "$name" && rm -rf "$name") ;;
 esac
