@@ -89,12 +89,12 @@ class BraxVecEnv:
         # One env's reset under a jit of its own: where a program resets more than once (init:
         # its envs, then the eval slots) JAX traces the physics' forward pass once, and a
         # program's trace of the reset is kept for the next program traced in the same context.
-        self._reset_one = jax.jit(self.brax_env.reset)
+        self._reset_jit = jax.jit(self.brax_env.reset)
 
     @functools.cached_property
     def _single_spec(self) -> brax_envs.State:
         # Traced, never run: brax's observation_size property would execute reset eagerly.
-        return jax.eval_shape(self._reset_one, jax.random.PRNGKey(0))
+        return jax.eval_shape(self._reset_jit, jax.random.PRNGKey(0))
 
     @property
     def obs_size(self) -> int:
@@ -107,7 +107,7 @@ class BraxVecEnv:
         )
 
     def _reset_physics(self, keys: jax.Array) -> tuple[brax_envs.State, jax.Array]:
-        bstate = strong(jax.vmap(self._reset_one)(keys), self._single_spec)
+        bstate = strong(jax.vmap(self._reset_jit)(keys), self._single_spec)
         return bstate, bstate.obs
 
     def reset(self, key: jax.Array, num_envs: int) -> EnvState:

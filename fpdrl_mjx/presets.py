@@ -10,9 +10,9 @@ from typing import Any
 
 # Step counts are whole chunks (--log-every), so that no run needs a second, shorter program
 # for its last chunk: 10,223,616 is 39 chunks of 262,144 (~10M). Ant and humanoid run for
-# about 9 minutes of a first run on an H100, compile and evals included (45,088,768 = 172 chunks
-# and 30,670,848 = 117: the env steps their preset's runs reached by then), the horizon their
-# results are measured at beside Brax PPO's.
+# about 9 minutes of a first run on an H100, compile and evals included, the horizon their
+# results are measured at beside Brax PPO's: 45,088,768 = 172 chunks (ant's ~94.5k env-steps/s
+# after a ~1-minute start) and 30,670,848 = 117 (what humanoid's run reached by 9 minutes).
 
 # Locomotion on a GPU: thousands of envs, large batches, a few updates per vectorised step. An
 # eval averages 128 episodes, as Brax's PPO and SAC do (their num_eval_envs): with 10, one fall
