@@ -10,6 +10,7 @@ import numpy as np
 
 from fpdrl_mjx import sweep
 from fpdrl_mjx.config import Config
+from fpdrl_mjx.metrics import eval_wall_time
 from fpdrl_mjx.update import UPDATE_KEYS
 
 # Metrics that measure time, not learning: they differ between otherwise identical runs.
@@ -111,6 +112,29 @@ def entropy_gap_note(record: dict[str, Any]) -> str | None:
                 f"policy's true entropy ({h_true:.1f}); {remedy} (docs/logprob.md)"
             )
     return None
+
+
+def eval_summary(records: list[dict[str, Any]]) -> str | None:
+    """The run's last console line on learning: its best eval return (the members' mean at each
+    eval), at which env step and by when its result was in, and its last; None without evals.
+    It covers the records given: a resumed run's, those since the resume."""
+    by_step: dict[int, list[dict[str, Any]]] = {}
+    for r in records:
+        if r.get("eval_return") is not None:
+            by_step.setdefault(r["env_steps"], []).append(r)
+    if not by_step:
+        return None
+    evals = [
+        (float(np.mean([r["eval_return"] for r in rs])), step, max(map(eval_wall_time, rs)))
+        for step, rs in sorted(by_step.items())
+    ]
+    (best, best_step, best_wall), (last, last_step, _) = max(evals, key=lambda e: e[0]), evals[-1]
+    members = len(by_step[last_step])
+    return (
+        f"best eval {best:,.1f} at env step {best_step:,} (in by {best_wall / 60:.1f} min); "
+        f"last {last:,.1f} at env step {last_step:,}"
+        + (f" (each the mean of {members} members)" if members > 1 else "")
+    )
 
 
 def peak_memory_gb() -> float | None:

@@ -22,6 +22,7 @@ from fpdrl_mjx.records import (
     check_finite,
     chunk_records,
     entropy_gap_note,
+    eval_summary,
     peak_memory_gb,
     progress_info,
 )
@@ -234,6 +235,8 @@ def _train(s: Setup, control: RunControl, quiet: bool, stop_after: int | None, t
         ckpt.close()
         if eval_programs is not None:
             eval_programs.close()
+    if (summary := eval_summary(result.records)) is not None:
+        say(summary)
     if result.interrupted:
         say(f"stopped at env step {env_steps}; resume with: python run.py --restore {run_dir}")
     mem = peak_memory_gb()

@@ -178,3 +178,31 @@ def test_progress_interactive_rich_bar() -> None:
     assert "starting" in text
     assert "compiled train_chunk in 2.5 s" in text
     assert "1,234 env-steps/s" in text and "eval 7.0" in text
+
+
+def test_eval_summary_names_the_best_eval_its_step_and_when_it_was_in() -> None:
+    from fpdrl_mjx.records import eval_summary
+
+    assert eval_summary([{"env_steps": 8, "train_return": 1.0}]) is None  # no eval yet
+    recs = [
+        {"env_steps": 8, "wall_time_s": 30.0, "eval_return": 10.0},
+        {"env_steps": 16, "wall_time_s": 60.0, "train_return": 2.0},  # no eval at this chunk
+        # a beside eval: its result was in two minutes after its policy
+        {"env_steps": 24, "wall_time_s": 90.0, "eval_return": 50.0, "eval_wall_time_s": 210.0},
+        {"env_steps": 32, "wall_time_s": 240.0, "eval_return": 20.0},
+    ]
+    assert eval_summary(recs) == (
+        "best eval 50.0 at env step 24 (in by 3.5 min); last 20.0 at env step 32"
+    )
+    # Several members: each eval is their mean; the later member's result sets when it was in.
+    two = [
+        {"env_steps": 8, "seed": 0, "wall_time_s": 30.0, "eval_return": 1_000.0},
+        {"env_steps": 8, "seed": 1, "wall_time_s": 30.0, "eval_return": 3_000.0,
+         "eval_wall_time_s": 66.0},
+        {"env_steps": 16, "seed": 0, "wall_time_s": 60.0, "eval_return": 500.0},
+        {"env_steps": 16, "seed": 1, "wall_time_s": 60.0, "eval_return": 700.0},
+    ]  # fmt: skip
+    assert eval_summary(two) == (
+        "best eval 2,000.0 at env step 8 (in by 1.1 min); last 600.0 at env step 16 "
+        "(each the mean of 2 members)"
+    )

@@ -619,6 +619,9 @@ def test_kill_9_mid_save_resumes_from_the_last_complete_checkpoint(
     recs = read_metrics("run")
     assert [r["env_steps"] for r in recs] == list(range(CHUNK, last + 2 * CHUNK + 1, CHUNK))
     assert "eval_return" in recs[-1]
+    evals = [r for r in recs if r["env_steps"] > last and "eval_return" in r]  # since the resume
+    best = max(evals, key=lambda r: r["eval_return"])
+    assert f"best eval {best['eval_return']:,.1f} at env step {best['env_steps']:,} " in out, out
 
 
 def test_sigterm_saves_exits_0_and_a_resume_without_the_buffer_refills_it(
