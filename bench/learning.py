@@ -7,7 +7,8 @@ as it goes; one still running at the budget is stopped and keeps its log.
 One PNG with the three curves, a JSON of all points (rewritten after each trainer, so a call cut
 short keeps what finished), and a table of the best return reached by 2, 5, 8 and 10 minutes.
 The trainers can run in separate calls (`--trainers brax_sac`) and be put together after with
-`--merge a/learning.json b/learning.json --trainers` (no trainer: table and plot only).
+`--merge a/learning.json b/learning.json` (table and plot only; `--trainers ours` with it runs
+ours too).
 
     python -m bench.learning --env ant --minutes 8 --out-dir $OUT/learn
     python -m bench.learning --env inverted_pendulum --minutes 1 --ours-flags "--preset smoke" \
@@ -186,8 +187,8 @@ def main() -> int:
     p.add_argument("--env", default="ant")
     p.add_argument("--minutes", type=float, default=8.0)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--trainers", nargs="*", default=["ours", "brax_ppo", "brax_sac"],
-                   choices=["ours", "brax_ppo", "brax_sac"])  # fmt: skip
+    p.add_argument("--trainers", nargs="*", default=None, choices=["ours", "brax_ppo", "brax_sac"],
+                   help="default: all three, or none with --merge")  # fmt: skip
     p.add_argument("--merge", nargs="*", type=Path, default=[],
                    help="learning.json files of earlier calls: their curves join")  # fmt: skip
     p.add_argument("--ours-flags", default="--eval-every 524288")  # an eval: ~2 s on a GPU
@@ -205,6 +206,8 @@ def main() -> int:
     if a.child:
         child_brax(a.child, a)
         return 0
+    if a.trainers is None:  # a merge alone never starts a training run by surprise
+        a.trainers = [] if a.merge else ["ours", "brax_ppo", "brax_sac"]
     if a.marks and not all(math.isfinite(m) and m > 0 for m in a.marks):
         p.error("--marks: minutes above 0")
     if "ours" in a.trainers:

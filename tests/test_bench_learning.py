@@ -84,6 +84,11 @@ def test_tables_by_mark_take_the_best_and_the_minute_before(tmp_path, monkeypatc
     )
     assert out[best + 2].split() == ["ours", "100", "900", "900*"]
     assert out[mean + 2].split() == ["ours", "100", "600", "-"]
+    no_trainers = [a for a in argv if a != "--trainers"]  # --merge alone trains nothing
+    monkeypatch.setattr(sys, "argv", [*no_trainers[:-2], "--out-dir", str(tmp_path / "m")])
+    assert L.main() == 0 and not (tmp_path / "m" / "ours").exists()
+    assert json.loads((tmp_path / "m" / "learning.json").read_text())["curves"].keys() == {"ours"}
+    capsys.readouterr()
     monkeypatch.setattr(sys, "argv", [*argv[:-4], "0", "--out-dir", str(tmp_path / "o")])
     with pytest.raises(SystemExit) as e:
         L.main()
