@@ -44,7 +44,7 @@ def beside_obstacle(cfg: Config, visible_devices: int) -> str | None:
     """What keeps a run's evals from stepping beside training (None: nothing)."""
     devices = visible_devices if cfg.num_devices is None else cfg.num_devices
     if not cfg.has_evals():
-        return "the run has no evals"
+        return "the run has no evals (--eval-episodes or --eval-every is 0)"
     if not cfg.eval_deterministic:
         return "its evals sample their actions (--no-eval-deterministic)"
     if devices != 1:
@@ -169,11 +169,11 @@ def validate(
     need(cfg.log_every > 0, "log_every", "an integer > 0")
     need(cfg.eval_every >= 0, "eval_every", "an integer >= 0")
     need(cfg.eval_episodes >= 0, "eval_episodes", "an integer >= 0")
-    if cfg.eval_beside:
-        need(cfg.has_evals(), "eval_beside",
-             "evals to run (--eval-episodes and --eval-every above 0)")  # fmt: skip
-        need(cfg.eval_deterministic, "eval_beside", "deterministic evals (--eval-deterministic)")
-        need(num_devices == 1, "eval_beside", "a run on one device (--num-devices 1)")
+    if cfg.eval_beside and (why := beside_obstacle(cfg, num_devices)):
+        raise ConfigError(
+            f"{flag('eval_beside')}: got True, but {why}; it needs deterministic evals to run "
+            "on one device (--no-eval-beside: evals in their own program)"
+        )
     need(run.max_minutes is None or run.max_minutes > 0, "max_minutes", "a number > 0")
     need(cfg.checkpoint_every >= 0, "checkpoint_every", "an integer >= 0")
     need(cfg.keep_checkpoints >= 1, "keep_checkpoints", "an integer >= 1")

@@ -115,8 +115,21 @@ def test_num_envs_must_split_over_the_devices():
     validate(tiny(num_envs=8), names, num_devices=4)
     with pytest.raises(ConfigError, match=r"^--batch-size: got 30, .*device count \(4\)"):
         validate(tiny(num_envs=8, batch_size=30), names, num_devices=4)
-    with pytest.raises(ConfigError, match=r"^--eval-beside: got True, .*one device"):
+    with pytest.raises(ConfigError, match=r"^--eval-beside: got True, but it runs on 4 devices"):
         validate(tiny(num_envs=8, eval_beside=True), names, num_devices=4)
+
+
+def test_eval_beside_refused_where_its_evals_cannot_step_beside():
+    """One rule (validate.beside_obstacle) for the refusal and for the preset's fallback note."""
+    names = envs.names()
+    validate(tiny(eval_beside=True), names)
+    for kw, why in (
+        ({"eval_episodes": 0}, "the run has no evals"),
+        ({"eval_every": 0}, "the run has no evals"),
+        ({"eval_deterministic": False}, "its evals sample their actions"),
+    ):
+        with pytest.raises(ConfigError, match=rf"^--eval-beside: got True, but {why}"):
+            validate(tiny(eval_beside=True, **kw), names)
 
 
 def test_help_lists_presets_and_documents_the_flags(capsys):
