@@ -126,7 +126,8 @@ case "${1:-1}" in
           gamma0.97_tau0.1) flags="--gamma 0.97 --tau 0.1" ;;  # together the preset's equal per env step
           tau0.1) flags="--tau 0.1" ;;
           critic512) flags="--critic-hidden 512 512 512" ;;
-          critic_lr1e-3) flags="--critic-lr 1e-3" ;;
+          critic_lr1e-3) flags="--critic-lr 1e-3" ;;  # 1.31x the preset's eval per env step (one seed)
+          critic512_lr1e-3) flags="--critic-hidden 512 512 512 --critic-lr 1e-3" ;;
           actor_lr1e-3) flags="--actor-lr 1e-3" ;;  # the known-critic probe fits faster, but folds
           lrs1e-3) flags="--actor-lr 1e-3 --critic-lr 1e-3" ;;
           target_logdet) flags="--trace logdet" ;;  # the exact density in the target too
@@ -383,10 +384,12 @@ PY
       # buffer (the goal runs of block 23 had none: what they cost); --max-minutes (MINUTES, 9)
       # only guards the call's limit. The run dir (checkpoints dropped) comes back as
       # $OUT/default_<env>_seed<S>.tgz, its console as .log: python -m fpdrl_mjx.report
-      # default_* --at-minutes 3 4 5 9, and the records' setup_s
-      name=default_${ENV:-ant}_seed${SEED:-0}
+      # default_* --at-minutes 3 4 5 9, and the records' setup_s. A candidate for the preset:
+      # FLAGS its flags, TAG its name (default_<env>_seed<S>_<TAG>), e.g. the critics' learning
+      # rate that led block 25's levers: TAG=critic_lr1e-3 FLAGS="--critic-lr 1e-3"
+      name=default_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
       timeout 575 python run.py --env "${ENV:-ant}" --num-envs 2048 --seed "${SEED:-0}" \
-        --compile-cache off --max-minutes "${MINUTES:-9}" --run-dir "$OUT/$name" 2>&1 \
+        --compile-cache off --max-minutes "${MINUTES:-9}" --run-dir "$OUT/$name" ${FLAGS:-} 2>&1 \
         | tee "$OUT/$name.log" | grep -v -iE "warn|warp" | tail -4
       rm -rf "$OUT/$name/checkpoints"
       (cd "$OUT" && tar czf "$name.tgz" "$name" && rm -rf "$name") ;;
