@@ -258,11 +258,12 @@ PY
       # one program (SWEEP, by default the actor's learning rate; SWEEP=init_alpha=1.0,0.1 next:
       # from 1, alpha is still above 0.4 after a third of a 5-minute run); each member gets 1/n
       # of the updates a single run would: compare per update, and beside block 17's single
-      # run; MINUTES
+      # run; MINUTES; SEEDS: each setting on that many seeds (--num-seeds), e.g. the critics'
+      # learning rate that led block 25's levers on one seed: SWEEP=critic_lr=3e-4,1e-3 SEEDS=3
       sweep=${SWEEP:-actor_lr=3e-4,1e-3,3e-3}
       d="$OUT"/sweep_${sweep%%=*}
       timeout $((60 * ${MINUTES:-5} + 40)) python run.py --env ant --num-envs 2048 \
-        --sweep "$sweep" --max-minutes "${MINUTES:-5}" --total-steps 400000000 \
+        --sweep "$sweep" ${SEEDS:+--num-seeds "$SEEDS"} --max-minutes "${MINUTES:-5}" --total-steps 400000000 \
         --eval-every 1048576 --checkpoint-every 0 --no-checkpoint-buffer \
         --run-dir "$d" 2>&1 | grep -v -iE "warn|warp" | tail -4
       rm -rf "$d"/checkpoints ;;
