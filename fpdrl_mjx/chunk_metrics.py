@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 
 from fpdrl_mjx.networks import Actor
+from fpdrl_mjx.networks.base import row_keys
+from fpdrl_mjx.networks.euler import mixed_orientation
 from fpdrl_mjx.types import TrainState
 from fpdrl_mjx.update import UPDATE_KEYS
 
@@ -22,6 +24,8 @@ Total = Callable[[Any], Any]
 
 DIAGNOSTIC_ROWS = 256  # states per device for the once-a-chunk `entropy_true`
 DIAGNOSTIC_SALT = 0xD1A6  # folded into the state's key: the training stream is untouched
+# `euler_fold_states`: the first FOLD_STATES of those states, FOLD_SAMPLES paths from each
+FOLD_STATES, FOLD_SAMPLES = 16, 16
 
 
 def env_sums(env_state: Any, num_envs: int, total: Total) -> Metrics:
@@ -71,7 +75,10 @@ def density_diagnostics(
     `sample`'s log-prob is an estimate, `entropy_estimate`, that estimate (`--trace`'s, which
     the critic's target takes even under `--actor-log-prob exact`) on the same samples; and for
     the flow `euler_folds`, the fraction of Euler steps with det(I + dt J) <= 0 (where a map
-    folds, that density, which assumes a one-to-one map, is wrong). From a key folded off the
+    folds, that density, which assumes a one-to-one map, is wrong), and `euler_fold_states`,
+    the fraction of FOLD_STATES states whose FOLD_SAMPLES paths disagree in that sign at some
+    step (`mixed_orientation`: that state's map folds; a map reversing orientation everywhere,
+    a reflection, is one-to-one and flags all of its paths or none). From a key folded off the
     state's: the training stream is untouched. Empty for an actor without a density."""
     if not actor.has_density:
         return {}
@@ -84,7 +91,17 @@ def density_diagnostics(
     if not actor.exact_log_prob:
         _, est = actor.sample(params, obs, key)
         out["entropy_estimate"] = total(jnp.sum(est)) / -rows
-    if actor.fold_fraction is not None:
-        folds = actor.fold_fraction(params, obs, key)
-        out["euler_folds"] = total(jnp.sum(folds)) / rows
+    if actor.fold_steps is not None:
+        states = obs[: min(FOLD_STATES, obs.shape[0])]
+        repeated = jnp.repeat(states, FOLD_SAMPLES, axis=0)  # each state's rows consecutive
+        n = obs.shape[0]
+        # one call for both: the first n rows are the paths of entropy_true's samples (their
+        # row keys), the rest FOLD_SAMPLES fresh paths from each of the first states
+        keys = jnp.concatenate(
+            [row_keys(key, n), row_keys(jax.random.fold_in(key, 1), repeated.shape[0])]
+        )
+        folded = actor.fold_steps(params, jnp.concatenate([obs, repeated]), keys)
+        out["euler_folds"] = total(jnp.sum(jnp.mean(folded[:, :n], axis=0))) / rows
+        mixed = mixed_orientation(folded[:, n:], FOLD_SAMPLES)
+        out["euler_fold_states"] = total(jnp.sum(mixed)) / total(jnp.float32(states.shape[0]))
     return out

@@ -14,11 +14,13 @@ import pytest
 from fpdrl_mjx.networks import stacked
 from fpdrl_mjx.networks.base import tanh_squash
 from fpdrl_mjx.networks.euler import (
+    euler_fold_steps,
     euler_folds,
     euler_step_density,
     flow_integrate,
     flow_sample_and_logprob,
     linearized,
+    mixed_orientation,
     resolve_trace,
 )
 from fpdrl_mjx.networks.flow import FlowVelocityNet, make_flow_actor
@@ -465,6 +467,29 @@ def test_euler_folds_counts_the_steps_that_are_not_one_to_one():
     np.testing.assert_allclose(
         euler_folds(cubic, jnp.array([[2.0], [0.1]]), flow_steps=4), [0.25, 0.0]
     )
+
+
+def test_mixed_orientation_tells_a_fold_from_a_reflection():
+    """Per state, its samples' det signs at each Euler step: one state's map that flips every
+    sample (v = -4a, dt = 1/4: I + dt J = 0, flagged at every point) is no evidence of a fold;
+    v = -a^3 from a0 = 2 and 0.1 (two samples of one state) flags the first and not the second
+    at step 1: that state's map changes orientation, so it folds."""
+    flip = linearized(lambda t, a: -4.0 * a)
+    cubic = linearized(lambda t, a: -(a**3))
+    both = euler_fold_steps(cubic, jnp.array([[2.0], [0.1]]), flow_steps=4)  # [K=4, 2]
+    assert both.shape == (4, 2) and both.dtype == jnp.bool_
+    np.testing.assert_array_equal(both[:, 0], [True, False, False, False])
+    assert not both[:, 1].any()
+    np.testing.assert_array_equal(mixed_orientation(both, 2), [True])
+    flips = euler_fold_steps(flip, jnp.array([[2.0], [0.1]]), flow_steps=4)
+    assert flips.all()
+    np.testing.assert_array_equal(mixed_orientation(flips, 2), [False])
+    # two states of two samples each, the rows of a state consecutive: [fold, flip]
+    joined = jnp.concatenate([both, flips], axis=1)
+    np.testing.assert_array_equal(mixed_orientation(joined, 2), [True, False])
+    # euler_folds is the per-sample mean of the same flags
+    np.testing.assert_allclose(euler_folds(cubic, jnp.array([[2.0], [0.1]]), flow_steps=4),
+                               [0.25, 0.0])  # fmt: skip
 
 
 def test_flow_state_encoder_takes_the_first_flow_encoder_layers_of_actor_hidden():

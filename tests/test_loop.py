@@ -103,6 +103,7 @@ def test_state_types_stable_and_one_trace(point_programs):
     # the trace's estimate (the critic target's) on the diagnostic's own samples, as near
     assert abs(m["entropy_estimate"] - m["entropy_true"]) < 0.5
     assert 0.0 <= m["euler_folds"] <= 1.0  # the flow's: a Gaussian logs none
+    assert 0.0 <= m["euler_fold_states"] <= 1.0
     # Learning actually changed the actor and alpha moved away from its initial value.
     assert not np.isclose(float(np.exp(state.learner.log_alpha)), cfg.init_alpha)
     assert (
@@ -150,6 +151,7 @@ def test_ablation_combinations_run(actor, critic):
     m = jax.device_get(m)
     assert m["finite"] == 1.0 and np.isfinite(m["critic_loss"])
     assert ("euler_folds" in m) == (actor == "flow")  # only a flow's steps can fold
+    assert ("euler_fold_states" in m) == (actor == "flow")
     assert ("entropy_estimate" in m) == (actor == "flow")  # a Gaussian's log pi is exact
 
 

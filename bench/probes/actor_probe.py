@@ -41,6 +41,7 @@ import optax
 
 from fpdrl_mjx.networks import Actor, make_flow_actor, make_gaussian_actor
 from fpdrl_mjx.networks import flow_reference as R
+from fpdrl_mjx.networks.euler import mixed_orientation
 from fpdrl_mjx.networks.velocity import sinusoidal_time_features
 
 ALPHA, Q_SCALE = 0.05, 20.0
@@ -136,12 +137,16 @@ def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
 
     log_alpha = jnp.log(jnp.float32(ALPHA if not auto else a.init_alpha))
     opt_state, alpha_state = opt.init(params), alpha_opt.init(log_alpha)
-    key, curve, alphas, fit, folds = jax.random.PRNGKey(a.seed + 1), {}, {}, {}, {}
+    key, curve, alphas, fit = jax.random.PRNGKey(a.seed + 1), {}, {}, {}
+    folds, fold_states = {}, {}
     s_held = jax.random.normal(jax.random.PRNGKey(5), (4096, obs_dim))  # states not trained on
     sample = jax.jit(actor.sample)
     # the flow's fraction of Euler steps with det(I + dt J) <= 0 on held-out states: where a
-    # map folds, the exact log|det| is not its density (it overstates the entropy)
-    fold = jax.jit(actor.fold_fraction) if actor.fold_fraction is not None else None
+    # map folds, the exact log|det| is not its density (it overstates the entropy); and the
+    # share of 64 held-out states whose 64 paths disagree in that sign (their maps fold; a
+    # reflection flags all of a state's paths or none)
+    fold = jax.jit(actor.fold_steps) if actor.fold_steps is not None else None
+    s_rep = jnp.repeat(s_held[:64], 64, axis=0)
     t0 = time.perf_counter()
     for i in range(1, a.steps + 1):
         key, k = jax.random.split(key)
@@ -153,6 +158,8 @@ def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
             fit[i] = -float(jnp.mean(q(s_held, sample(params, s_held, jax.random.PRNGKey(6))[0])))
             if fold is not None:
                 folds[i] = float(jnp.mean(fold(params, s_held, jax.random.PRNGKey(6))))
+                flags = fold(params, s_rep, jax.random.PRNGKey(7))
+                fold_states[i] = float(jnp.mean(mixed_orientation(flags, 64)))
     wall = time.perf_counter() - t0
     s = s_held
     act, logp = sample(params, s, jax.random.PRNGKey(6))
@@ -162,7 +169,7 @@ def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
     neg_q = -float(jnp.mean(q(s, act)))
     return {"variant": spec, "d": d, "loss": curve, "alpha": alphas, "fit": fit, "neg_q": neg_q,
             "wall_s": wall, "entropy_used": h_used, "entropy_true": h_true, "folds": folds,
-            "loss_true": neg_q - ALPHA * h_true}  # fmt: skip
+            "fold_states": fold_states, "loss_true": neg_q - ALPHA * h_true}  # fmt: skip
 
 
 def main() -> int:
@@ -194,7 +201,8 @@ def main() -> int:
             rows.append(probe(v, d, a))
             r = rows[-1]
             print(f"d={d} {v}: loss {r['loss']}  fit {r['fit']}  H used {r['entropy_used']:.2f} "
-                  f"true {r['entropy_true']:.2f}  folds {r['folds']}  ({r['wall_s']:.0f} s)",
+                  f"true {r['entropy_true']:.2f}  folds {r['folds']}  "
+                  f"fold states {r['fold_states']}  ({r['wall_s']:.0f} s)",
                   flush=True)  # fmt: skip
             a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows}))
     a.out.write_text(json.dumps({"args": vars(a) | {"out": str(a.out)}, "rows": rows}, indent=1))

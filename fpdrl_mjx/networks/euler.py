@@ -23,9 +23,9 @@ from fpdrl_mjx.config import TRACES
 from fpdrl_mjx.networks.base import row_keys, standard_normal_logpdf
 
 __all__ = [
-    "JvpFn", "MAX_UNROLL", "VelocityFn", "draw_probes", "euler_folds",
+    "JvpFn", "MAX_UNROLL", "VelocityFn", "draw_probes", "euler_fold_steps", "euler_folds",
     "euler_step_density", "flow_integrate", "flow_sample_and_logprob", "linearized",
-    "resolve_trace", "time_grid", "unroll_for",
+    "mixed_orientation", "resolve_trace", "time_grid", "unroll_for",
 ]  # fmt: skip
 
 # (t scalar, a[B, d]) -> v[B, d], row i of v a function of row i of a alone
@@ -169,9 +169,9 @@ def flow_sample_and_logprob(
     return u, logp_u
 
 
-def euler_folds(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
-    """[B]: the fraction of a0's K Euler maps a -> a + dt v(t, a) with det(I + dt J) <= 0 at a:
-    singular or orientation-reversing there. A map whose det changes sign folds (is not
+def euler_fold_steps(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
+    """[K, B] bool: whether each of a0's K Euler maps a -> a + dt v(t, a) has det(I + dt J) <= 0
+    at a: singular or orientation-reversing there. A map whose det changes sign folds (is not
     one-to-one), and there the "logdet" density, which assumes it is, is wrong; one that
     reverses orientation everywhere (a reflection) need not."""
     ts, dt = time_grid(flow_steps, a0.dtype)
@@ -182,8 +182,24 @@ def euler_folds(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.A
         sign, _ = jnp.linalg.slogdet(eye + dt * jnp.moveaxis(cols, 0, -2))
         return a + dt * v, sign <= 0
 
-    _, folded = jax.lax.scan(step, a0, ts, unroll=unroll_for(flow_steps))  # [K, B]
+    _, folded = jax.lax.scan(step, a0, ts, unroll=unroll_for(flow_steps))
+    return folded
+
+
+def euler_folds(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
+    """[B]: the fraction of a0's K Euler maps with det(I + dt J) <= 0 (`euler_fold_steps`)."""
+    folded = euler_fold_steps(velocity_jvp, a0, flow_steps=flow_steps)
     return jnp.mean(folded.astype(a0.dtype), axis=0)
+
+
+def mixed_orientation(folded: jax.Array, samples: int) -> jax.Array:
+    """[S] bool from `euler_fold_steps`' [K, S * samples] flags of `samples` consecutive rows per
+    state (the same state, independent a0): whether at some Euler step that state's samples
+    disagree, det(I + dt J) <= 0 at some and > 0 at others. The step's map is one map per
+    state, so its det changes sign between those points: it is not a local diffeomorphism
+    everywhere and (generically) folds, where a reflection flags all of them or none."""
+    per = folded.reshape(folded.shape[0], -1, samples)  # [K, S, samples]
+    return jnp.any(jnp.any(per, axis=-1) & ~jnp.all(per, axis=-1), axis=0)
 
 
 def flow_integrate(velocity_fn: VelocityFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:

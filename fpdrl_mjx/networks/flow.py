@@ -20,7 +20,7 @@ from fpdrl_mjx.networks.base import Actor, Params, row_keys, tanh_squash
 from fpdrl_mjx.networks.euler import (
     JvpFn,
     VelocityFn,
-    euler_folds,
+    euler_fold_steps,
     flow_integrate,
     flow_sample_and_logprob,
     resolve_trace,
@@ -139,9 +139,9 @@ def flow_actor(
 
         return sample
 
-    def fold_fraction(params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+    def fold_steps(params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
         a0, _, jvp = start(params, obs, key)  # the paths of `sample`'s actions
-        return euler_folds(jvp, a0, flow_steps=flow_steps)
+        return euler_fold_steps(jvp, a0, flow_steps=flow_steps)
 
     def mode(params: Params, obs: jax.Array) -> jax.Array:
         s_tok = net.apply(params, obs, method="encode_state")  # [B, d_model]
@@ -155,5 +155,5 @@ def flow_actor(
         mode=mode,
         sample_exact=sampler("logdet"),
         exact_log_prob=trace == "logdet",
-        fold_fraction=fold_fraction,
+        fold_steps=fold_steps,
     )
