@@ -40,9 +40,10 @@ def can_eval_beside(cfg: Config, visible_devices: int) -> bool:
     return beside_obstacle(cfg, visible_devices) is None
 
 
-def beside_obstacle(cfg: Config, visible_devices: int) -> str | None:
-    """What keeps a run's evals from stepping beside training (None: nothing)."""
-    devices = visible_devices if cfg.num_devices is None else cfg.num_devices
+def beside_obstacle(cfg: Config, default_devices: int) -> str | None:
+    """What keeps a run's evals from stepping beside training (None: nothing);
+    `default_devices`: the devices the run takes where --num-devices is not given."""
+    devices = default_devices if cfg.num_devices is None else cfg.num_devices
     if not cfg.has_evals():
         return "the run has no evals (--eval-episodes or --eval-every is 0)"
     if not cfg.eval_deterministic:
