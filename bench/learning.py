@@ -28,10 +28,12 @@ import argparse
 import json
 import math
 import os
+import re
 import shlex
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 from bench import ROOT
@@ -161,18 +163,32 @@ def ended_before(points: list[dict], minutes: float) -> bool:
     return bool(points) and max(q["wall_s"] for q in points) < 60 * minutes
 
 
-def plot(curves: dict[str, list[dict]], out: Path, env: str) -> None:
+def seed_groups(names: list[str]) -> dict[str, str]:
+    """Each curve's group: its name up to ", seed N" (the seeds of one setting share a colour and
+    one legend entry), or the name itself."""
+    return {n: re.split(r", seed \d+", n, maxsplit=1)[0] for n in names}
+
+
+def plot(curves: dict[str, list[dict]], out: Path, env: str) -> list[str]:
+    """Write the curves' PNG to `out`; returns the legend's entries."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(7, 4 + 0.25 * len(curves)), dpi=100)  # the legend goes below
+    groups = seed_groups(list(curves))
+    runs = Counter(groups.values())  # curves per group
+    fig = Figure(figsize=(7, 4 + 0.25 * len(runs)), dpi=100)  # the legend goes below
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
+    colours = {g: f"C{i % 10}" for i, g in enumerate(runs)}
+    seen: set[str] = set()
     for name, pts in curves.items():
         pts = [p for p in pts if p["eval_return"] is not None]
         if pts:
+            g = groups[name]
+            label = None if g in seen else g if runs[g] == 1 else f"{g} ({runs[g]} runs)"
+            seen.add(g)
             ax.plot([p["wall_s"] / 60 for p in pts], [p["eval_return"] for p in pts], "o-",
-                    label=name)  # fmt: skip
+                    color=colours[g], markersize=3, label=label)  # fmt: skip
     ax.set_xlabel("wall-clock minutes (compile included)")
     ax.set_ylabel("eval return")
     ax.set_title(env)
@@ -180,6 +196,7 @@ def plot(curves: dict[str, list[dict]], out: Path, env: str) -> None:
     ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.15), fontsize="small", frameon=False)
     fig.tight_layout()
     fig.savefig(out)
+    return [t.get_text() for t in ax.get_legend().get_texts()]
 
 
 def main() -> int:

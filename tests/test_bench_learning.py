@@ -93,3 +93,19 @@ def test_tables_by_mark_take_the_best_and_the_minute_before(tmp_path, monkeypatc
     with pytest.raises(SystemExit) as e:
         L.main()
     assert e.value.code == 2 and "--marks: minutes above 0" in capsys.readouterr().err
+
+
+def test_a_settings_seeds_share_one_colour_and_one_legend_entry(tmp_path):
+    from bench import learning
+
+    names = ["FP-DRL, H200, seed 0", "FP-DRL, H200, seed 12 (to 6 min)", "Brax PPO", "SAC, seed 1"]
+    assert learning.seed_groups(names) == {
+        "FP-DRL, H200, seed 0": "FP-DRL, H200",
+        "FP-DRL, H200, seed 12 (to 6 min)": "FP-DRL, H200",
+        "Brax PPO": "Brax PPO",
+        "SAC, seed 1": "SAC",
+    }
+    curves = {n: [{"wall_s": 60.0 * i, "eval_return": float(i)} for i in range(3)] for n in names}
+    legend = learning.plot(curves, tmp_path / "p.png", "ant")
+    assert legend == ["FP-DRL, H200 (2 runs)", "Brax PPO", "SAC"]
+    assert (tmp_path / "p.png").stat().st_size > 0
