@@ -50,12 +50,15 @@ CRITIC_AT_SCALE: dict[str, Any] = dict(critic_layer_norm=True)
 EVAL_AS_MEASURED: dict[str, Any] = dict(eval_every=1_048_576)
 
 PRESETS: dict[str, dict[str, Any]] = {
+    # ant's critics step at 1e-3 (SAC's 3e-4 elsewhere): at the same updates/s, it learned more
+    # per env step on 3 seeds (two of them to 40M of its 45M; the actor at 1e-3 did not)
     "ant": {
         **LOCOMOTION,
         **FLOW_AT_SCALE,
         **CRITIC_AT_SCALE,
         **EVAL_AS_MEASURED,
         "total_steps": 45_088_768,
+        "critic_lr": 1e-3,
     },
     "halfcheetah": LOCOMOTION,
     "hopper": LOCOMOTION,

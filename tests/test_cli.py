@@ -322,6 +322,10 @@ def test_ant_preset_takes_hutchinson2_and_a_flag_restores_the_papers_trace():
     assert paper.num_layers == 2
     assert cli.parse(["--env", "ant", "--num-layers", "2"])[0].num_layers == 2
     assert not cli.parse(["--env", "ant", "--no-critic-layer-norm"])[0].critic_layer_norm
+    # ant's critics at 1e-3; humanoid's and the paper's at SAC's 3e-4; a flag wins
+    assert (ant.critic_lr, humanoid.critic_lr, paper.critic_lr) == (1e-3, 3e-4, 3e-4)
+    assert (ant.actor_lr, ant.alpha_lr) == (3e-4, 3e-4)
+    assert cli.parse(["--env", "ant", "--critic-lr", "3e-4"])[0].critic_lr == 3e-4
 
 
 def test_locomotion_evals_average_128_episodes_as_brax_does():

@@ -125,11 +125,9 @@ case "${1:-1}" in
           gamma0.97) flags="--gamma 0.97" ;;
           gamma0.97_tau0.1) flags="--gamma 0.97 --tau 0.1" ;;  # together the preset's equal per env step
           tau0.1) flags="--tau 0.1" ;;
-          critic512) flags="--critic-hidden 512 512 512" ;;
-          critic_lr1e-3) flags="--critic-lr 1e-3" ;;  # 1.31x the preset's eval per env step (one seed)
-          critic512_lr1e-3) flags="--critic-hidden 512 512 512 --critic-lr 1e-3" ;;
+          critic512) flags="--critic-hidden 512 512 512" ;;  # at the preset's critic rate, 1e-3
+          critic_lr3e-4) flags="--critic-lr 3e-4" ;;  # the preset's critic rate undone
           actor_lr1e-3) flags="--actor-lr 1e-3" ;;  # the known-critic probe fits faster, but folds
-          lrs1e-3) flags="--actor-lr 1e-3 --critic-lr 1e-3" ;;
           target_logdet) flags="--trace logdet" ;;  # the exact density in the target too
           quantiles16) flags="--num-quantiles 16" ;;
           # the entropy target, both ways (at two blocks and plain critics neither moved the
@@ -258,8 +256,8 @@ PY
       # one program (SWEEP, by default the actor's learning rate; SWEEP=init_alpha=1.0,0.1 next:
       # from 1, alpha is still above 0.4 after a third of a 5-minute run); each member gets 1/n
       # of the updates a single run would: compare per update, and beside block 17's single
-      # run; MINUTES; SEEDS: each setting on that many seeds (--num-seeds), e.g. the critics'
-      # learning rate that led block 25's levers on one seed: SWEEP=critic_lr=3e-4,1e-3 SEEDS=3
+      # run; MINUTES; SEEDS: each setting on that many seeds (--num-seeds), e.g.
+      # SWEEP=tau=0.005,0.02 SEEDS=3
       sweep=${SWEEP:-actor_lr=3e-4,1e-3,3e-3}
       d="$OUT"/sweep_${sweep%%=*}
       timeout $((60 * ${MINUTES:-5} + 40)) python run.py --env ant --num-envs 2048 \
@@ -386,8 +384,8 @@ PY
       # only guards the call's limit. The run dir (checkpoints dropped) comes back as
       # $OUT/default_<env>_seed<S>.tgz, its console as .log: python -m fpdrl_mjx.report
       # default_* --at-minutes 3 4 5 9, and the records' setup_s. A candidate for the preset:
-      # FLAGS its flags, TAG its name (default_<env>_seed<S>_<TAG>), e.g. the critics' learning
-      # rate that led block 25's levers: TAG=critic_lr1e-3 FLAGS="--critic-lr 1e-3"
+      # FLAGS its flags, TAG its name (default_<env>_seed<S>_<TAG>), e.g. humanoid's critics at
+      # ant's rate: ENV=humanoid TAG=critic_lr1e-3 FLAGS="--critic-lr 1e-3"
       name=default_${ENV:-ant}_seed${SEED:-0}${TAG:+_$TAG}
       timeout 575 python run.py --env "${ENV:-ant}" --num-envs 2048 --seed "${SEED:-0}" \
         --compile-cache off --max-minutes "${MINUTES:-9}" --run-dir "$OUT/$name" ${FLAGS:-} 2>&1 \
