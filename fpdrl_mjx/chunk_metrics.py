@@ -85,23 +85,27 @@ def density_diagnostics(
     params = state.learner.actor
     obs = normalize(state.obs_norm, state.env.obs[:DIAGNOSTIC_ROWS])
     key = jax.random.fold_in(state.key, DIAGNOSTIC_SALT)
-    _, logp = actor.sample_exact(params, obs, key)
-    rows = total(jnp.float32(obs.shape[0]))
+    folds: Metrics = {}
+    n = obs.shape[0]
+    rows = total(jnp.float32(n))
+    if actor.sample_exact_folds is None:
+        _, logp = actor.sample_exact(params, obs, key)
+    else:
+        states = obs[: min(FOLD_STATES, n)]
+        repeated = jnp.repeat(states, FOLD_SAMPLES, axis=0)  # each state's rows consecutive
+        # one call for both: the first n rows are entropy_true's samples (the row keys
+        # sample_exact(params, obs, key) takes), the rest FOLD_SAMPLES fresh paths from each of
+        # the first states
+        keys = jnp.concatenate(
+            [row_keys(key, n), row_keys(jax.random.fold_in(key, 1), repeated.shape[0])]
+        )
+        _, logp, folded = actor.sample_exact_folds(params, jnp.concatenate([obs, repeated]), keys)
+        logp = logp[:n]
+        folds["euler_folds"] = total(jnp.sum(jnp.mean(folded[:, :n], axis=0))) / rows
+        mixed = mixed_orientation(folded[:, n:], FOLD_SAMPLES)
+        folds["euler_fold_states"] = total(jnp.sum(mixed)) / total(jnp.float32(states.shape[0]))
     out = {"entropy_true": total(jnp.sum(logp)) / -rows}
     if not actor.exact_log_prob:
         _, est = actor.sample(params, obs, key)
         out["entropy_estimate"] = total(jnp.sum(est)) / -rows
-    if actor.fold_steps is not None:
-        states = obs[: min(FOLD_STATES, obs.shape[0])]
-        repeated = jnp.repeat(states, FOLD_SAMPLES, axis=0)  # each state's rows consecutive
-        n = obs.shape[0]
-        # one call for both: the first n rows are the paths of entropy_true's samples (their
-        # row keys), the rest FOLD_SAMPLES fresh paths from each of the first states
-        keys = jnp.concatenate(
-            [row_keys(key, n), row_keys(jax.random.fold_in(key, 1), repeated.shape[0])]
-        )
-        folded = actor.fold_steps(params, jnp.concatenate([obs, repeated]), keys)
-        out["euler_folds"] = total(jnp.sum(jnp.mean(folded[:, :n], axis=0))) / rows
-        mixed = mixed_orientation(folded[:, n:], FOLD_SAMPLES)
-        out["euler_fold_states"] = total(jnp.sum(mixed)) / total(jnp.float32(states.shape[0]))
-    return out
+    return {**out, **folds}

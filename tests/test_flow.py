@@ -15,7 +15,6 @@ from fpdrl_mjx.networks import stacked
 from fpdrl_mjx.networks.base import tanh_squash
 from fpdrl_mjx.networks.euler import (
     euler_fold_steps,
-    euler_folds,
     euler_step_density,
     flow_integrate,
     flow_sample_and_logprob,
@@ -318,8 +317,13 @@ def test_sample_exact_is_the_logdet_density_of_the_same_actions(trace):
     logdet = make_flow_actor(d, trace="logdet", **_cfg(1))
     params = jax.tree_util.tree_map(lambda x: x * 3.0, _params(d, 1))  # a clearly curved flow
     run = jax.jit(lambda p: (actor.sample(p, obs, key), actor.sample_exact(p, obs, key),
-                             logdet.sample(p, obs, key)))  # fmt: skip
-    (act, lp), (act_x, lp_x), (act_l, lp_l) = run(params)
+                             logdet.sample(p, obs, key),
+                             actor.sample_exact_folds(p, obs, key)))  # fmt: skip
+    (act, lp), (act_x, lp_x), (act_l, lp_l), (act_f, lp_f, folded) = run(params)
+    # the diagnostics' call: sample_exact's actions and density, with each step's flags
+    np.testing.assert_array_equal(np.asarray(act_f), np.asarray(act_x))
+    np.testing.assert_array_equal(np.asarray(lp_f), np.asarray(lp_x))
+    assert folded.shape == (4, obs.shape[0]) and folded.dtype == jnp.bool_  # K = 4 (the default)
     np.testing.assert_allclose(np.asarray(act_x), np.asarray(act), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(act_l), np.asarray(act), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(np.asarray(act_l), np.asarray(act_x))  # the same program
@@ -457,6 +461,10 @@ def test_euler_folds_counts_the_steps_that_are_not_one_to_one():
     action folds (det <= 0) exactly when c dt >= 1; with v = -a^3 the step's Jacobian term
     -3 a^2 dt shrinks with |a| along a path, so only its first steps fold where |a| starts
     large."""
+
+    def euler_folds(jvp, a0, flow_steps):  # the fraction of each path's steps flagged
+        return np.mean(np.asarray(euler_fold_steps(jvp, a0, flow_steps=flow_steps)), axis=0)
+
     c = jnp.array([0.5, 4.0, 8.0])[:, None]  # dt = 1/4: 0.125, 1.0, 2.0
     linear = linearized(lambda t, a: -c * a)
     np.testing.assert_array_equal(euler_folds(linear, jnp.ones((3, 1)), flow_steps=4), [0, 1, 1])
@@ -487,9 +495,6 @@ def test_mixed_orientation_tells_a_fold_from_a_reflection():
     # two states of two samples each, the rows of a state consecutive: [fold, flip]
     joined = jnp.concatenate([both, flips], axis=1)
     np.testing.assert_array_equal(mixed_orientation(joined, 2), [True, False])
-    # euler_folds is the per-sample mean of the same flags
-    np.testing.assert_allclose(euler_folds(cubic, jnp.array([[2.0], [0.1]]), flow_steps=4),
-                               [0.25, 0.0])  # fmt: skip
 
 
 def test_flow_state_encoder_takes_the_first_flow_encoder_layers_of_actor_hidden():

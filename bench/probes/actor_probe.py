@@ -145,7 +145,9 @@ def probe(spec: str, d: int, a: argparse.Namespace) -> dict:
     # map folds, the exact log|det| is not its density (it overstates the entropy); and the
     # share of 64 held-out states whose 64 paths disagree in that sign (their maps fold; a
     # reflection flags all of a state's paths or none)
-    fold = jax.jit(actor.fold_steps) if actor.fold_steps is not None else None
+    fold = None
+    if actor.sample_exact_folds is not None:
+        fold = jax.jit(lambda p, s, k: actor.sample_exact_folds(p, s, k)[2])  # [K, B] flags
     s_rep = jnp.repeat(s_held[:64], 64, axis=0)
     t0 = time.perf_counter()
     for i in range(1, a.steps + 1):

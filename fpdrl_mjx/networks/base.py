@@ -33,10 +33,12 @@ class Actor(NamedTuple):
     # Whether `sample`'s log_prob already is that exact density (Gaussian; flow with "logdet"),
     # not an estimate of it (the flow's trace modes).
     exact_log_prob: bool
-    # (params, obs[B, obs_dim], key) -> [K, B] bool: for each of the K steps of `sample`'s path,
-    # whether its map may not be one-to-one there (the flow's Euler steps with
-    # det(I + dt J) <= 0); None: none can fold.
-    fold_steps: Callable[[Params, jax.Array, jax.Array], jax.Array] | None = None
+    # (params, obs[B, obs_dim], key) -> `sample_exact`'s (action, log_prob) and [K, B] bool: for
+    # each of the K steps of that path, whether its map may not be one-to-one there (the flow's
+    # Euler steps with det(I + dt J) <= 0, from the same determinants); None: none can fold.
+    sample_exact_folds: (
+        Callable[[Params, jax.Array, jax.Array], tuple[jax.Array, jax.Array, jax.Array]] | None
+    ) = None
     # Whether the policy has a density at all (False: a deterministic or diffusion actor, whose
     # log_prob outputs are zeros that no loss reads; no `entropy_true` is logged for it).
     has_density: bool = True

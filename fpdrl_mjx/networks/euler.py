@@ -23,9 +23,9 @@ from fpdrl_mjx.config import TRACES
 from fpdrl_mjx.networks.base import row_keys, standard_normal_logpdf
 
 __all__ = [
-    "JvpFn", "MAX_UNROLL", "VelocityFn", "draw_probes", "euler_fold_steps", "euler_folds",
-    "euler_step_density", "flow_integrate", "flow_sample_and_logprob", "linearized",
-    "mixed_orientation", "resolve_trace", "time_grid", "unroll_for",
+    "JvpFn", "MAX_UNROLL", "VelocityFn", "draw_probes", "euler_fold_steps", "euler_step_density",
+    "euler_step_slogdet", "flow_integrate", "flow_sample_and_logprob", "flow_sample_logdet_folds",
+    "linearized", "mixed_orientation", "resolve_trace", "time_grid", "unroll_for",
 ]  # fmt: skip
 
 # (t scalar, a[B, d]) -> v[B, d], row i of v a function of row i of a alone
@@ -80,16 +80,12 @@ def euler_step_density(
     d = a.shape[-1]
     # Rows are independent, so a tangent [B, d] gives row i's J_i x_i, and one call gives v and
     # every direction's JVP (for "exact" and "logdet" the d basis vectors, the same each row).
-    if trace in ("exact", "logdet"):
+    if trace == "exact":
         eye = jnp.eye(d, dtype=a.dtype)
         v, cols = velocity_jvp(t, a, eye[:, None, :])  # cols[k, i, j] = (J_i)_jk
-        if trace == "exact":  # the diagonal k = j, summed
-            dlogp = dt * jnp.einsum("kik->i", cols)
-        else:
-            # The Euler map a -> a + dt v(t, a) has Jacobian I + dt J; its log|det| makes
-            # log_prob the true density of the discrete sampler's output (no ODE
-            # discretisation error). det(I + dt J^T) = det(I + dt J).
-            _, dlogp = jnp.linalg.slogdet(eye + dt * jnp.moveaxis(cols, 0, -2))  # [B, k, j]
+        dlogp = dt * jnp.einsum("kik->i", cols)  # the diagonal k = j, summed
+    elif trace == "logdet":
+        v, _, dlogp = euler_step_slogdet(velocity_jvp, t, a, dt)
     elif trace in ("hutchinson", "hutchinson2"):
         if probes is None:
             raise ValueError(f"trace={trace!r} needs probes")
@@ -101,6 +97,19 @@ def euler_step_density(
     else:
         raise ValueError(f"unresolved trace mode {trace!r} (call resolve_trace first)")
     return v, dlogp
+
+
+def euler_step_slogdet(
+    velocity_jvp: JvpFn, t: jax.Array, a: jax.Array, dt: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One Euler map a -> a + dt v(t, a) at (t, a[B, d]): v[B, d] and the sign and log|det| [B]
+    of its Jacobian I + dt J (d JVPs along the basis vectors, the same each row). Its log|det|
+    makes log_prob the true density of the discrete sampler's output (no ODE discretisation
+    error) where the map is one-to-one; det(I + dt J^T) = det(I + dt J)."""
+    eye = jnp.eye(a.shape[-1], dtype=a.dtype)
+    v, cols = velocity_jvp(t, a, eye[:, None, :])  # cols[k, i, j] = (J_i)_jk
+    sign, logabsdet = jnp.linalg.slogdet(eye + dt * jnp.moveaxis(cols, 0, -2))  # [B, k, j]
+    return v, sign, logabsdet
 
 
 def draw_probes(keys: jax.Array, flow_steps: int, probes: int, d: int, dtype: Any) -> jax.Array:
@@ -149,6 +158,8 @@ def flow_sample_and_logprob(
     """
     d = a0.shape[-1]
     trace = resolve_trace(trace, d) if trace == "auto" else trace
+    if trace == "logdet":  # one integration of the exact density, its flags unused here
+        return flow_sample_logdet_folds(velocity_jvp, a0, flow_steps=flow_steps)[:2]
     ts, dt = time_grid(flow_steps, a0.dtype)
     probes = None
     if trace in ("hutchinson", "hutchinson2"):
@@ -169,27 +180,30 @@ def flow_sample_and_logprob(
     return u, logp_u
 
 
-def euler_fold_steps(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
-    """[K, B] bool: whether each of a0's K Euler maps a -> a + dt v(t, a) has det(I + dt J) <= 0
-    at a: singular or orientation-reversing there. A map whose det changes sign folds (is not
-    one-to-one), and there the "logdet" density, which assumes it is, is wrong; one that
-    reverses orientation everywhere (a reflection) need not."""
+def flow_sample_logdet_folds(
+    velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`flow_sample_and_logprob` with trace="logdet" -> (u[B, d], log p(u) [B]), and [K, B]
+    bool: whether each of the K Euler maps has det(I + dt J) <= 0 where the path crosses it,
+    singular or orientation-reversing there (from the same slogdet). A map whose det changes
+    sign folds (is not one-to-one), and there that density, which assumes it is, is wrong; one
+    that reverses orientation everywhere (a reflection) need not."""
     ts, dt = time_grid(flow_steps, a0.dtype)
-    eye = jnp.eye(a0.shape[-1], dtype=a0.dtype)
 
-    def step(a, t):
-        v, cols = velocity_jvp(t, a, eye[:, None, :])
-        sign, _ = jnp.linalg.slogdet(eye + dt * jnp.moveaxis(cols, 0, -2))
-        return a + dt * v, sign <= 0
+    def step(carry, t):
+        a, logp = carry
+        v, sign, logabsdet = euler_step_slogdet(velocity_jvp, t, a, dt)
+        return (a + dt * v, logp - logabsdet), sign <= 0
 
-    _, folded = jax.lax.scan(step, a0, ts, unroll=unroll_for(flow_steps))
-    return folded
+    init = (a0, standard_normal_logpdf(a0))
+    (u, logp_u), folded = jax.lax.scan(step, init, ts, unroll=unroll_for(flow_steps))
+    return u, logp_u, folded
 
 
-def euler_folds(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
-    """[B]: the fraction of a0's K Euler maps with det(I + dt J) <= 0 (`euler_fold_steps`)."""
-    folded = euler_fold_steps(velocity_jvp, a0, flow_steps=flow_steps)
-    return jnp.mean(folded.astype(a0.dtype), axis=0)
+def euler_fold_steps(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
+    """[K, B] bool: `flow_sample_logdet_folds`' flags alone (each Euler step's det(I + dt J) <= 0
+    along a0's path)."""
+    return flow_sample_logdet_folds(velocity_jvp, a0, flow_steps=flow_steps)[2]
 
 
 def mixed_orientation(folded: jax.Array, samples: int) -> jax.Array:

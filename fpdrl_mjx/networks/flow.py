@@ -20,9 +20,9 @@ from fpdrl_mjx.networks.base import Actor, Params, row_keys, tanh_squash
 from fpdrl_mjx.networks.euler import (
     JvpFn,
     VelocityFn,
-    euler_fold_steps,
     flow_integrate,
     flow_sample_and_logprob,
+    flow_sample_logdet_folds,
     resolve_trace,
 )
 from fpdrl_mjx.networks.stacked import ATTENTION_IMPLS
@@ -139,9 +139,10 @@ def flow_actor(
 
         return sample
 
-    def fold_steps(params: Params, obs: jax.Array, key: jax.Array) -> jax.Array:
+    def sample_exact_folds(params: Params, obs: jax.Array, key: jax.Array):
         a0, _, jvp = start(params, obs, key)  # the paths of `sample`'s actions
-        return euler_fold_steps(jvp, a0, flow_steps=flow_steps)
+        u, logp_u, folded = flow_sample_logdet_folds(jvp, a0, flow_steps=flow_steps)
+        return (*tanh_squash(u, logp_u), folded)  # ([B, d], [B], [K, B])
 
     def mode(params: Params, obs: jax.Array) -> jax.Array:
         s_tok = net.apply(params, obs, method="encode_state")  # [B, d_model]
@@ -155,5 +156,5 @@ def flow_actor(
         mode=mode,
         sample_exact=sampler("logdet"),
         exact_log_prob=trace == "logdet",
-        fold_steps=fold_steps,
+        sample_exact_folds=sample_exact_folds,
     )
