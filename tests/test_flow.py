@@ -14,10 +14,10 @@ import pytest
 from fpdrl_mjx.networks import stacked
 from fpdrl_mjx.networks.base import tanh_squash
 from fpdrl_mjx.networks.euler import (
-    euler_fold_steps,
     euler_step_density,
     flow_integrate,
     flow_sample_and_logprob,
+    flow_sample_logdet_folds,
     linearized,
     mixed_orientation,
     resolve_trace,
@@ -454,6 +454,11 @@ def test_invalid_config():
         make_flow_actor(2, d_model=10, num_heads=4)
     with pytest.raises(ValueError):
         make_flow_actor(8, hutchinson_probes=0)
+
+
+def euler_fold_steps(jvp, a0, flow_steps):
+    """[K, B]: each Euler step's det(I + dt J) <= 0 flags along a0's paths."""
+    return flow_sample_logdet_folds(jvp, a0, flow_steps=flow_steps)[2]
 
 
 def test_euler_folds_counts_the_steps_that_are_not_one_to_one():

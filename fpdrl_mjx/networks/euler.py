@@ -23,7 +23,7 @@ from fpdrl_mjx.config import TRACES
 from fpdrl_mjx.networks.base import row_keys, standard_normal_logpdf
 
 __all__ = [
-    "JvpFn", "MAX_UNROLL", "VelocityFn", "draw_probes", "euler_fold_steps", "euler_step_density",
+    "JvpFn", "MAX_UNROLL", "VelocityFn", "draw_probes", "euler_step_density",
     "euler_step_slogdet", "flow_integrate", "flow_sample_and_logprob", "flow_sample_logdet_folds",
     "linearized", "mixed_orientation", "resolve_trace", "time_grid", "unroll_for",
 ]  # fmt: skip
@@ -200,18 +200,13 @@ def flow_sample_logdet_folds(
     return u, logp_u, folded
 
 
-def euler_fold_steps(velocity_jvp: JvpFn, a0: jax.Array, *, flow_steps: int) -> jax.Array:
-    """[K, B] bool: `flow_sample_logdet_folds`' flags alone (each Euler step's det(I + dt J) <= 0
-    along a0's path)."""
-    return flow_sample_logdet_folds(velocity_jvp, a0, flow_steps=flow_steps)[2]
-
-
 def mixed_orientation(folded: jax.Array, samples: int) -> jax.Array:
-    """[S] bool from `euler_fold_steps`' [K, S * samples] flags of `samples` consecutive rows per
-    state (the same state, independent a0): whether at some Euler step that state's samples
-    disagree, det(I + dt J) <= 0 at some and > 0 at others. The step's map is one map per
-    state, so its det changes sign between those points: it is not a local diffeomorphism
-    everywhere and (generically) folds, where a reflection flags all of them or none."""
+    """[S] bool from `flow_sample_logdet_folds`' [K, S * samples] flags of `samples`
+    consecutive rows per state (the same state, independent a0): whether at some Euler step
+    that state's samples disagree, det(I + dt J) <= 0 at some and > 0 at others. The step's
+    map is one map per state, so its det changes sign between those points: it is not a local
+    diffeomorphism everywhere and (generically) folds, where a reflection flags all of them or
+    none."""
     per = folded.reshape(folded.shape[0], -1, samples)  # [K, S, samples]
     return jnp.any(jnp.any(per, axis=-1) & ~jnp.all(per, axis=-1), axis=0)
 

@@ -10,7 +10,7 @@ tested and benchmarked against.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -124,25 +124,21 @@ def flow_actor(
         s_tok = net.apply(params, obs, method="encode_state")  # [B, d_model], once
         return a0, halves[:, 1], velocity_jvp(params, s_tok)
 
-    def sampler(trace: str) -> Callable[[Params, jax.Array, jax.Array], Any]:
-        def sample(params: Params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-            a0, probe_keys, jvp = start(params, obs, key)
-            u, logp_u = flow_sample_and_logprob(
-                jvp,
-                a0,
-                probe_keys,
-                flow_steps=flow_steps,
-                trace=trace,
-                hutchinson_probes=hutchinson_probes,
-            )
-            return tanh_squash(u, logp_u)  # ([B, d], [B])
-
-        return sample
+    def sample(params: Params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        a0, probe_keys, jvp = start(params, obs, key)
+        u, logp_u = flow_sample_and_logprob(
+            jvp, a0, probe_keys, flow_steps=flow_steps, trace=trace,
+            hutchinson_probes=hutchinson_probes,
+        )  # fmt: skip
+        return tanh_squash(u, logp_u)  # ([B, d], [B])
 
     def sample_exact_folds(params: Params, obs: jax.Array, key: jax.Array):
         a0, _, jvp = start(params, obs, key)  # the paths of `sample`'s actions
         u, logp_u, folded = flow_sample_logdet_folds(jvp, a0, flow_steps=flow_steps)
         return (*tanh_squash(u, logp_u), folded)  # ([B, d], [B], [K, B])
+
+    def sample_exact(params: Params, obs: jax.Array, key: jax.Array):
+        return sample_exact_folds(params, obs, key)[:2]  # the flags unused: not computed
 
     def mode(params: Params, obs: jax.Array) -> jax.Array:
         s_tok = net.apply(params, obs, method="encode_state")  # [B, d_model]
@@ -152,9 +148,9 @@ def flow_actor(
     # init is jitted: eager Flax init dispatches op by op and takes seconds on CPU.
     return Actor(
         init=jax.jit(init),
-        sample=sampler(trace),
+        sample=sample,
         mode=mode,
-        sample_exact=sampler("logdet"),
+        sample_exact=sample_exact,
         exact_log_prob=trace == "logdet",
         sample_exact_folds=sample_exact_folds,
     )
