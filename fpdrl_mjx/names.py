@@ -62,14 +62,36 @@ def _setting(value: Any) -> str:
     return "x".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
 
 
+def command_defaults(config: dict[str, Any]) -> dict[str, Any]:
+    """The settings `python run.py --env ENV [--preset P] [--algo A]` trains with when no other
+    flag is given: Config's defaults under the env's (or P's) preset and a baseline's own
+    defaults (td3's policy delay 2, ...). A config without an env gets Config's defaults."""
+    from fpdrl_mjx.config import ConfigError
+    from fpdrl_mjx.presets import preset_for
+
+    out = Config().to_dict()
+    if config.get("env") is None:
+        return out
+    try:
+        out.update(preset_for(config["env"], config.get("preset")))
+    except ConfigError:  # a preset this version does not have
+        pass
+    if config.get("algo") in BASELINES:  # fpdrl and sac set nothing (JAX loads only here)
+        from fpdrl_mjx.algos import defaults
+
+        out.update(defaults(config["algo"]))
+    return out
+
+
 def distinguishing_settings(
     configs: Sequence[dict[str, Any]], groups: Sequence[Hashable]
 ) -> list[list[str]]:
     """Per config, ['policy_delay=2', ...]: the settings (not RUN_CONTROL) in which it and the
     other configs of its group (groups[i]: e.g. its env and algorithm) differ, each named where
-    the config's value is not Config's default (every value is named where no config of the
-    group has the default). Configs of a group whose lists are equal are seeds of one variant."""
-    defaults = Config().to_dict()
+    the config's value is not its command's default (`command_defaults`: on ant, its preset's
+    LayerNorm critics are not named, plain ones are; every value is named where no config of
+    the group has its default). Configs of a group whose lists are equal are seeds of one
+    variant."""
     members: dict[Hashable, list[int]] = {}
     for i, g in enumerate(groups):
         members.setdefault(g, []).append(i)
@@ -77,13 +99,14 @@ def distinguishing_settings(
     for idx in members.values():
         group = [configs[i] for i in idx]
         keys = sorted({k for c in group for k in c} - RUN_CONTROL)
+        defaults = [command_defaults(c) for c in group]
         for k in keys:
             values = [_setting(c.get(k)) for c in group]
             if len(set(values)) == 1:
                 continue
-            default = _setting(defaults.get(k))
-            for i, v in zip(idx, values, strict=True):
-                if v != default or default not in values:
+            is_default = [v == _setting(d.get(k)) for v, d in zip(values, defaults, strict=True)]
+            for i, v, at_default in zip(idx, values, is_default, strict=True):
+                if not at_default or not any(is_default):
                     out[i].append(f"{k}={v}")
     return out
 

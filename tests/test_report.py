@@ -129,7 +129,8 @@ def test_collect_groups_by_env_and_algorithm(runs: list[Path]) -> None:
 def test_runs_that_differ_in_a_setting_are_variants_not_seeds(tmp_path: Path) -> None:
     # seeds 0 and 1 of the default, a policy delay, and two traces (neither the default):
     # only the first two are seeds of one variant; intervals and step counts do not count
-    fp = dict(env="ant", actor="flow", critic="quantile", records=curve(1, 2))
+    # (hopper's preset sets none of these: the defaults are Config's)
+    fp = dict(env="hopper", actor="flow", critic="quantile", records=curve(1, 2))
     dirs = [
         write_run(tmp_path, "a", seed=0, policy_delay=1, trace="auto", eval_every=100, **fp),
         write_run(tmp_path, "b", seed=1, policy_delay=1, trace="auto", total_steps=900, **fp),
@@ -138,7 +139,7 @@ def test_runs_that_differ_in_a_setting_are_variants_not_seeds(tmp_path: Path) ->
         write_run(tmp_path, "e", seed=0, policy_delay=1, trace="hutchinson2", flow_steps=7, **fp),
     ]
     assert report.collect(dirs) == {
-        "ant": {
+        "hopper": {
             "FP-DRL": [2.0, 2.0],
             "FP-DRL (policy_delay=2)": [2.0],
             "FP-DRL (trace=hutchinson2)": [2.0],
@@ -146,7 +147,49 @@ def test_runs_that_differ_in_a_setting_are_variants_not_seeds(tmp_path: Path) ->
         }
     }
     two = [write_run(tmp_path, t, seed=0, trace=t, **fp) for t in ("exact", "logdet")]
-    assert set(report.collect(two)["ant"]) == {"FP-DRL (trace=exact)", "FP-DRL (trace=logdet)"}
+    assert set(report.collect(two)["hopper"]) == {"FP-DRL (trace=exact)", "FP-DRL (trace=logdet)"}
+
+
+def test_a_variant_is_named_by_where_it_leaves_its_command_not_configs_defaults(
+    tmp_path: Path,
+) -> None:
+    # ant's preset has LayerNorm critics (Config: plain) and K = 2; td3 delays its actor by 2
+    # (Config: 1): the runs of the default commands are unnamed, the ones that undo them named
+    from fpdrl_mjx.algos import defaults
+    from fpdrl_mjx.config import Config
+    from fpdrl_mjx.presets import preset_for
+
+    ant = {**Config().to_dict(), **preset_for("ant", None), "records": curve(1, 2)}
+    ant.pop("seed")
+    dirs = [
+        write_run(tmp_path, "preset", seed=0, **ant),
+        write_run(tmp_path, "plain", seed=0, **{**ant, "critic_layer_norm": False}),
+        write_run(tmp_path, "td3", seed=0, **{**ant, **defaults("td3")}),
+        write_run(tmp_path, "td3_1", seed=0, **{**ant, **defaults("td3"), "policy_delay": 1}),
+    ]
+    assert report.collect(dirs) == {
+        "ant": {
+            "FP-DRL (K=2)": [2.0],
+            "FP-DRL (K=2, critic_layer_norm=False)": [2.0],
+            "TD3": [2.0],
+            "TD3 (policy_delay=1)": [2.0],
+        }
+    }
+    # --preset paper's runs are measured from the paper's values
+    paper = {**Config().to_dict(), **preset_for("ant", "paper"), "preset": "paper"}
+    paper.pop("seed")
+    assert names.distinguishing_settings(
+        [paper, {**paper, "critic_layer_norm": True}], ["a", "a"]
+    ) == [[], ["critic_layer_norm=True"]]
+
+
+def test_only_the_baselines_bring_defaults_of_their_own() -> None:
+    # command_defaults loads the algorithms (JAX) only for names.BASELINES: the others set
+    # nothing beyond their networks
+    from fpdrl_mjx.algos import ALGOS, defaults
+
+    for name in set(ALGOS) - set(names.BASELINES):
+        assert set(defaults(name)) <= {"algo", "actor", "critic"}, name
 
 
 def test_markdown_table_exact(runs: list[Path]) -> None:
