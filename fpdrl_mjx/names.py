@@ -99,11 +99,13 @@ def distinguishing_settings(
     for idx in members.values():
         group = [configs[i] for i in idx]
         keys = sorted({k for c in group for k in c} - RUN_CONTROL)
-        defaults = [command_defaults(c) for c in group]
+        defaults: list[dict[str, Any]] | None = None  # only where the group has variants
         for k in keys:
             values = [_setting(c.get(k)) for c in group]
             if len(set(values)) == 1:
                 continue
+            if defaults is None:
+                defaults = [command_defaults(c) for c in group]
             is_default = [v == _setting(d.get(k)) for v, d in zip(values, defaults, strict=True)]
             for i, v, at_default in zip(idx, values, is_default, strict=True):
                 if not at_default or not any(is_default):
