@@ -35,15 +35,17 @@ def variant_name(config: dict[str, Any]) -> str:
 
 
 def ablated_settings(config: dict[str, Any]) -> list[str]:
-    """['N=16', 'K=7', ...]: the ablated settings of a saved config that differ from the
-    defaults (quantiles for a quantile critic, flow steps for a flow actor); used as labels."""
-    out = []
+    """['N=16', 'K=7', ...]: the ablated settings of a saved config that differ from its
+    command's defaults (`command_defaults`: on ant, its preset's K = 2 is not named), quantiles
+    for a quantile critic and flow steps for a flow actor; used as labels."""
+    out: list[str] = []
     if config.get("algo", "fpdrl") in BASELINES:  # their networks are their own
         return out
     n, k = config.get("num_quantiles"), config.get("flow_steps")
-    if config.get("critic") == "quantile" and n not in (None, Config.num_quantiles):
+    defaults = command_defaults(config)
+    if config.get("critic") == "quantile" and n not in (None, defaults["num_quantiles"]):
         out.append(f"N={n}")
-    if config.get("actor") == "flow" and k not in (None, Config.flow_steps):
+    if config.get("actor") == "flow" and k not in (None, defaults["flow_steps"]):
         out.append(f"K={k}")
     return out
 

@@ -166,11 +166,13 @@ def test_a_variant_is_named_by_where_it_leaves_its_command_not_configs_defaults(
         write_run(tmp_path, "plain", seed=0, **{**ant, "critic_layer_norm": False}),
         write_run(tmp_path, "td3", seed=0, **{**ant, **defaults("td3")}),
         write_run(tmp_path, "td3_1", seed=0, **{**ant, **defaults("td3"), "policy_delay": 1}),
+        write_run(tmp_path, "k4", seed=0, **{**ant, "flow_steps": Config.flow_steps}),
     ]
     assert report.collect(dirs) == {
         "ant": {
-            "FP-DRL (K=2)": [2.0],
-            "FP-DRL (K=2, critic_layer_norm=False)": [2.0],
+            "FP-DRL": [2.0],
+            "FP-DRL (critic_layer_norm=False)": [2.0],
+            f"FP-DRL (K={Config.flow_steps})": [2.0],
             "TD3": [2.0],
             "TD3 (policy_delay=1)": [2.0],
         }
