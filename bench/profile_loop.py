@@ -18,7 +18,13 @@ command buffers off (`--xla_gpu_enable_command_buffer=`) unless `--keep-command-
 kernel is then launched alone, so the parts are exact while the wall time is that of a program
 without graphs (compare it with a `--keep-command-buffers` run, or `bench.throughput`).
 
+`--preset` profiles the env's own preset instead, the program `python run.py --env ENV
+--num-envs N` trains (variant sac: with `--algo sac`): its batch, updates, networks and flow
+settings, its diagnostics; evals and saves off.
+
     python -m bench.profile_loop --env ant --num-envs 2048 --variants fpdrl sac --out $OUT/pl.json
+    python -m bench.profile_loop --env ant --num-envs 2048 --preset --iters-per-chunk 8 \\
+        --variants fpdrl sac --out $OUT/pl_preset.json
     python -m bench.profile_loop --env inverted_pendulum --num-envs 8 --batch-size 64 \\
         --iters-per-chunk 16 --variants sac  # CPU
 """
@@ -41,6 +47,7 @@ from bench.throughput import bench_config
 SCOPES = ("act", "env_step", "replay_insert", "replay_sample", "critic_target", "critic_update",
           "actor_update", "alpha_update", "target_ema")  # fmt: skip
 VARIANTS = {"fpdrl": ("flow", "quantile"), "sac": ("gaussian", "mean")}
+BENCH = {"batch_size": 8192, "updates": 8, "buffer_size": 1 << 20}  # without --preset
 # `%name = type opcode(...), ..., metadata={op_name="jit(train_chunk)/while/body/..." ...}`
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$")
 _OPCODE = re.compile(r"\s([a-z][\w\-]*)\(")
@@ -97,12 +104,40 @@ def device_events(trace_dir: str) -> list[dict]:
             if e.get("ph") == "X" and (e.get("args") or {}).get("hlo_op")]  # fmt: skip
 
 
+def preset_config(a: argparse.Namespace, variant: str):
+    """What `python run.py --env ENV --num-envs N` trains (variant sac: `--algo sac`), with
+    --batch-size / --updates / --buffer-size where given; one chunk of random acting
+    (learning_starts), then two of learning; no evals, no saves."""
+    import dataclasses
+
+    from fpdrl_mjx.cli import parse
+
+    argv = ["--env", a.env, "--num-envs", str(a.num_envs)]
+    argv += ["--algo", "sac"] if variant == "sac" else []
+    for name, value in (("--batch-size", a.batch_size), ("--updates-per-step", a.updates),
+                        ("--buffer-size", a.buffer_size)):  # fmt: skip
+        argv += [name, str(value)] if value is not None else []
+    cfg, _ = parse(argv)
+    if (cfg.actor, cfg.critic) != VARIANTS[variant]:
+        raise ValueError(f"{variant}: the preset trains {cfg.actor} + {cfg.critic}")
+    chunk = a.num_envs * a.iters_per_chunk
+    return dataclasses.replace(
+        cfg, learning_starts=chunk, log_every=chunk, total_steps=3 * chunk, eval_every=0,
+        eval_episodes=0, eval_beside=False, checkpoint_every=0, checkpoint_buffer=False,
+    )  # fmt: skip
+
+
 def profile(a: argparse.Namespace, variant: str) -> dict:
     import jax
 
-    from fpdrl_mjx.setup import setup
+    from fpdrl_mjx.setup import setup  # checks the config (config.validate)
 
-    s = setup(bench_config(a, *VARIANTS[variant], chunks=2))
+    if a.preset:
+        cfg = preset_config(a, variant)
+    else:
+        a = argparse.Namespace(**{**vars(a), **{k: getattr(a, k) or d for k, d in BENCH.items()}})
+        cfg = bench_config(a, *VARIANTS[variant], chunks=2)
+    s = setup(cfg)
     cfg, state = s.cfg, s.init_state()
     t = time.perf_counter()
     compiled = s.programs.train_chunk.lower(state, s.hyper, cfg.iters_per_chunk()).compile()
@@ -149,10 +184,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--env", default="ant")
     p.add_argument("--num-envs", type=int, default=2048)
-    p.add_argument("--batch-size", type=int, default=8192)
-    p.add_argument("--updates", type=int, default=8, help="gradient updates per env step")
+    p.add_argument("--batch-size", type=int, default=None, help="default 8192 (--preset: its)")
+    p.add_argument("--updates", type=int, default=None,
+                   help="gradient updates per env step; default 8 (--preset: its)")  # fmt: skip
     p.add_argument("--iters-per-chunk", type=int, default=32, help="vectorised steps a chunk")
-    p.add_argument("--buffer-size", type=int, default=1 << 20)
+    p.add_argument("--buffer-size", type=int, default=None, help="default 2^20 (--preset: its)")
+    p.add_argument("--preset", action="store_true",
+                   help="the env's own preset as run.py trains it (sac: --algo sac)")  # fmt: skip
     p.add_argument("--variants", nargs="+", default=["fpdrl", "sac"], choices=sorted(VARIANTS))
     p.add_argument("--out", type=Path, default=Path("profile_loop.json"))
     p.add_argument("--keep-command-buffers", action="store_true",
@@ -172,13 +210,14 @@ def main() -> None:
             row = {"variant": v, "error": repr(e)[-300:]}
         res["rows"].append(row)
         a.out.write_text(json.dumps(res, indent=1))
-    print(f"\ndevice {res['device']}, jax {res['jax']}, {a.env}, {a.num_envs} envs, batch "
-          f"{a.batch_size}, {a.updates} updates per env step; ms per env step")  # fmt: skip
+    print(f"\ndevice {res['device']}, jax {res['jax']}, {a.env}, {a.num_envs} envs"
+          f"{', the preset' if a.preset else ''}; ms per env step")  # fmt: skip
     for r in res["rows"]:
         if "error" in r:
             print(f"{r['variant']}: ERROR {r['error'][-80:]}")
             continue
-        print(f"{r['variant']} ({r['actor']} + {r['critic']}, {r['physics']} physics): wall "
+        print(f"{r['variant']} ({r['actor']} + {r['critic']}, {r['physics']} physics, batch "
+              f"{r['batch_size']}, {r['updates']} updates per env step): wall "
               f"{r['wall_ms_per_iter']:.2f} ms, kernels {r['kernel_ms_per_iter']:.2f} ms (busy "
               f"{r['busy_fraction']:.2f}), {r['env_steps_per_s']:,.0f} env-steps/s, compile "
               f"{r['compile_s']:.0f} s, command buffers {'on' if r['command_buffers'] else 'off'}, "

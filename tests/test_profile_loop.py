@@ -28,3 +28,24 @@ def test_instruction_scopes_of_a_compiled_module():
     assert {"critic_update", "env_step"} <= found
     assert None in found  # the while loop: its events enclose its body's, so it is skipped
     assert all(v is None or v in (*P.SCOPES, "other", P.NO_METADATA) for v in found)
+
+
+def test_the_preset_profile_is_the_run_of_the_default_command_without_evals_or_saves():
+    # every setting the command's (`--algo sac` for the sac variant), but the schedule: one
+    # chunk of random acting, two of learning, no evals, no saves
+    import argparse
+    import dataclasses
+
+    from fpdrl_mjx.cli import parse
+
+    a = argparse.Namespace(env="ant", num_envs=16, batch_size=1024, updates=None,
+                           buffer_size=None, iters_per_chunk=4)  # fmt: skip
+    schedule = {"learning_starts": 64, "log_every": 64, "total_steps": 192, "eval_every": 0,
+                "eval_episodes": 0, "eval_beside": False, "checkpoint_every": 0,
+                "checkpoint_buffer": False}  # fmt: skip
+    for variant, extra in (("fpdrl", []), ("sac", ["--algo", "sac"])):
+        run, _ = parse(["--env", "ant", "--num-envs", "16", "--batch-size", "1024", *extra])
+        cfg = P.preset_config(a, variant)
+        assert cfg == dataclasses.replace(run, **schedule), variant
+        assert (cfg.actor, cfg.critic) == P.VARIANTS[variant]
+    assert (cfg.flow_steps, cfg.actor_batch_size) == (2, 512)  # the ant preset's, not Config's
