@@ -9,8 +9,10 @@ critic_target, critic_update, actor_update, alpha_update, target_ema) sort the t
 variant, milliseconds per vectorised env step in each part, its share of all kernel time,
 kernels launched, and how busy the device was (kernel time / wall time; on a CPU, thunks of
 several threads overlap, so it can pass 1). "other" is JAX code outside those scopes (keys,
-metrics), "(no metadata)" what XLA added itself (copies of loop carries), "(not in the module)"
-events naming no instruction of the module (their names are listed: the top ones by time).
+metrics); "actor_update/velocity" is the flow's velocity field (and its JVPs) inside the actor's
+update, "actor_update/slogdet" the exact density's log-determinants there (SUBSCOPES); "(no
+metadata)" what XLA added itself (copies of loop carries), "(not in the module)" events naming
+no instruction of the module (their names are listed: the top ones by time).
 
 On a GPU, XLA runs a loop body's kernels as CUDA graphs (command buffers), and the profiler then
 names the graph, not the instructions (98% of the events on an H100). The script turns
@@ -46,6 +48,9 @@ from bench.throughput import bench_config
 
 SCOPES = ("act", "env_step", "replay_insert", "replay_sample", "critic_target", "critic_update",
           "actor_update", "alpha_update", "target_ema")  # fmt: skip
+# The flow's own scopes (networks/flow.py, networks/euler.py): its velocity field (with its JVPs)
+# and the exact density's log-determinants, counted apart inside each of SCOPES.
+SUBSCOPES = ("velocity", "slogdet")
 VARIANTS = {"fpdrl": ("flow", "quantile"), "sac": ("gaussian", "mean")}
 BENCH = {"batch_size": 8192, "updates": 8, "buffer_size": 1 << 20}  # without --preset
 # `%name = type opcode(...), ..., metadata={op_name="jit(train_chunk)/while/body/..." ...}`
@@ -60,14 +65,17 @@ NOT_IN_MODULE = "(not in the module)"  # events naming no instruction (e.g. a CU
 
 
 def scope_of(op_name: str) -> str:
-    """The innermost of our named scopes in a JAX name stack ('other' if none): the stack's
-    parts are split on '/' and unwrapped from transformations such as transpose(jvp(...))."""
-    found = "other"
+    """The innermost of our named scopes in a JAX name stack ('other' if none), and within it
+    the innermost of the flow's (SUBSCOPES) as 'actor_update/slogdet': the stack's parts are
+    split on '/' and unwrapped from transformations such as transpose(jvp(...))."""
+    found, sub = "other", None
     for part in op_name.split("/"):
         for name in re.split(r"[()]", part):
             if name in SCOPES:
-                found = name
-    return found
+                found, sub = name, None
+            elif name in SUBSCOPES:
+                sub = name
+    return f"{found}/{sub}" if sub else found
 
 
 def instruction_scopes(hlo_text: str) -> dict[str, str | None]:

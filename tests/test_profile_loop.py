@@ -12,6 +12,10 @@ def test_scope_of_takes_the_innermost_scope_through_transformations():
     assert P.scope_of("jit(f)/transpose(jvp(actor_update))/mul") == "actor_update"
     assert P.scope_of("jit(f)/act/cond/branch_1/critic_target/add") == "critic_target"
     assert P.scope_of("jit(f)/while/body/split") == "other"
+    # the flow's own scopes, within the loop's
+    assert P.scope_of("jit(f)/actor_update/transpose(jvp(velocity))/dot") == "actor_update/velocity"
+    assert P.scope_of("jit(f)/actor_update/velocity/slogdet/lu") == "actor_update/slogdet"
+    assert P.scope_of("jit(f)/velocity/critic_target/add") == "critic_target"
 
 
 def test_instruction_scopes_of_a_compiled_module():

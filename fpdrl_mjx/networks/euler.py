@@ -108,7 +108,8 @@ def euler_step_slogdet(
     error) where the map is one-to-one; det(I + dt J^T) = det(I + dt J)."""
     eye = jnp.eye(a.shape[-1], dtype=a.dtype)
     v, cols = velocity_jvp(t, a, eye[:, None, :])  # cols[k, i, j] = (J_i)_jk
-    sign, logabsdet = jnp.linalg.slogdet(eye + dt * jnp.moveaxis(cols, 0, -2))  # [B, k, j]
+    with jax.named_scope("slogdet"):  # for profiles (bench.profile_loop)
+        sign, logabsdet = jnp.linalg.slogdet(eye + dt * jnp.moveaxis(cols, 0, -2))  # [B, k, j]
     return v, sign, logabsdet
 
 

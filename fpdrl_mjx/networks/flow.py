@@ -109,11 +109,20 @@ def flow_actor(
         a = jnp.zeros((action_dim,), obs.dtype)
         return net.init(key, t, a, obs[0])
 
+    # The named scope "velocity" marks the field's ops for profiles (bench.profile_loop).
     def velocity_fn(params: Params, s_tok: jax.Array) -> VelocityFn:
-        return lambda t, a: net.apply(params, t, a, s_tok, method="velocity")
+        def v(t: jax.Array, a: jax.Array) -> jax.Array:
+            with jax.named_scope("velocity"):
+                return net.apply(params, t, a, s_tok, method="velocity")
+
+        return v
 
     def velocity_jvp(params: Params, s_tok: jax.Array) -> JvpFn:
-        return lambda t, a, x: net.apply(params, t, a, s_tok, x, method="velocity_jvp")
+        def v_jvp(t: jax.Array, a: jax.Array, x: jax.Array):
+            with jax.named_scope("velocity"):
+                return net.apply(params, t, a, s_tok, x, method="velocity_jvp")
+
+        return v_jvp
 
     def start(params: Params, obs: jax.Array, key: jax.Array):
         # Row i's noise comes from its own key alone: the base noise from the first half of
