@@ -44,7 +44,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.throughput import bench_config
+from bench.throughput import bench_config, bench_schedule
 
 SCOPES = ("act", "env_step", "replay_insert", "replay_sample", "critic_target", "critic_update",
           "actor_update", "alpha_update", "target_ema")  # fmt: skip
@@ -128,11 +128,7 @@ def preset_config(a: argparse.Namespace, variant: str):
     cfg, _ = parse(argv)
     if (cfg.actor, cfg.critic) != VARIANTS[variant]:
         raise ValueError(f"{variant}: the preset trains {cfg.actor} + {cfg.critic}")
-    chunk = a.num_envs * a.iters_per_chunk
-    return dataclasses.replace(
-        cfg, learning_starts=chunk, log_every=chunk, total_steps=3 * chunk, eval_every=0,
-        eval_episodes=0, eval_beside=False, checkpoint_every=0, checkpoint_buffer=False,
-    )  # fmt: skip
+    return dataclasses.replace(cfg, **bench_schedule(a.num_envs, a.iters_per_chunk, chunks=2))
 
 
 def profile(a: argparse.Namespace, variant: str) -> dict:
@@ -140,11 +136,7 @@ def profile(a: argparse.Namespace, variant: str) -> dict:
 
     from fpdrl_mjx.setup import setup  # checks the config (config.validate)
 
-    if a.preset:
-        cfg = preset_config(a, variant)
-    else:
-        a = argparse.Namespace(**{**vars(a), **{k: getattr(a, k) or d for k, d in BENCH.items()}})
-        cfg = bench_config(a, *VARIANTS[variant], chunks=2)
+    cfg = preset_config(a, variant) if a.preset else bench_config(a, *VARIANTS[variant], chunks=2)
     s = setup(cfg)
     cfg, state = s.cfg, s.init_state()
     t = time.perf_counter()
@@ -205,6 +197,10 @@ def main() -> None:
                    help="leave XLA's CUDA graphs on (the trainer's own program; the profiler "
                         "then cannot name their kernels' instructions)")  # fmt: skip
     a = p.parse_args()
+    if not a.preset:  # the preset brings its own
+        for k, default in BENCH.items():
+            if getattr(a, k) is None:
+                setattr(a, k, default)
     if not a.keep_command_buffers:  # before jax starts its backend
         flags = os.environ.get("XLA_FLAGS", "")
         os.environ["XLA_FLAGS"] = f"{flags} --xla_gpu_enable_command_buffer=".strip()

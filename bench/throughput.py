@@ -30,23 +30,31 @@ def _peak_gb() -> float | None:
     return None if p is None else p / 2**30
 
 
+def bench_schedule(num_envs: int, iters_per_chunk: int, chunks: int) -> dict:
+    """The Config fields of a timed run: one chunk of random acting (learning_starts), then
+    `chunks` of learning; no evals, no saves."""
+    chunk = num_envs * iters_per_chunk
+    return dict(
+        learning_starts=chunk, log_every=chunk, total_steps=chunk * (1 + chunks), eval_every=0,
+        eval_episodes=0, eval_beside=False, checkpoint_every=0, checkpoint_buffer=False,
+    )  # fmt: skip
+
+
 def bench_config(a: argparse.Namespace, actor: str, critic: str, *, chunks: int,
                  dtype: str = "float32"):  # fmt: skip
-    """The run this script (and `bench.profile_loop`) times: Brax SAC's widths (2 x 256), one
-    chunk of random acting (learning_starts), then `chunks` of learning; no evals, no saves."""
+    """The run this script (and `bench.profile_loop`) times: Brax SAC's widths (2 x 256) on
+    `bench_schedule`."""
     import dataclasses
 
     from fpdrl_mjx.config import Config
 
-    chunk = a.num_envs * a.iters_per_chunk
     return dataclasses.replace(
         Config(),
         env=a.env, actor=actor, critic=critic, num_envs=a.num_envs, batch_size=a.batch_size,
-        updates_per_step=a.updates, learning_starts=chunk, log_every=chunk,
-        total_steps=chunk * (1 + chunks), buffer_size=a.buffer_size,
-        critic_hidden=(256, 256), actor_hidden=(256, 256), eval_every=0, eval_episodes=0,
-        checkpoint_every=0, checkpoint_buffer=False,
+        updates_per_step=a.updates, buffer_size=a.buffer_size,
+        critic_hidden=(256, 256), actor_hidden=(256, 256),
         episode_length=1000, matmul_dtype=dtype,
+        **bench_schedule(a.num_envs, a.iters_per_chunk, chunks),
     )  # fmt: skip
 
 
